@@ -1,0 +1,5 @@
+import sys
+
+from levstereo_core.cli import main
+
+sys.exit(main())
