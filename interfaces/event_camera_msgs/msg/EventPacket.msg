@@ -1,0 +1,1 @@
+../../../levstereo_core/data/EventPacket.msg

@@ -1,0 +1,47 @@
+"""Stereo backbones behind one interface.
+
+``make_backbone(name, **config)`` returns an object with
+``predict(left_stack, right_stack, hints=None) -> (H, W) float32 disparity`` (0 = invalid), where the stacks are
+``(C, H, W)`` float32 and ``hints`` an optional ``(H, W)`` float32 sparse disparity map (0 = none) used by the
+Guided / Concat fusion inputs. Names: ``"classical"`` (embedded, no weights, the default) and ``"secff"``
+(the SE-CFF network of the paper, torch).
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Protocol
+
+import numpy as np
+
+BACKBONES: dict[str, str] = {
+    "classical": "levstereo_core.backbones.classical",
+    "secff": "levstereo_core.backbones.secff",
+}
+
+
+class StereoBackbone(Protocol):
+    """What every backbone provides."""
+
+    max_disparity: int
+
+    def predict(self, left_stack: np.ndarray, right_stack: np.ndarray, hints: np.ndarray | None = None) -> np.ndarray:
+        ...
+
+
+class UnknownBackboneError(ValueError):
+    pass
+
+
+def make_backbone(name: str, **config) -> StereoBackbone:
+    """Build a backbone by name; ``config`` are the fields of that backbone's config dataclass."""
+    if name not in BACKBONES:
+        raise UnknownBackboneError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)}")
+    module = importlib.import_module(BACKBONES[name])
+    return module.create(**config)
+
+
+def load_checkpoint(path, **kwargs):
+    """Read a SE-CFF / eventvppstereo checkpoint without executing pickled code (see ``backbones.checkpoint``)."""
+    from levstereo_core.backbones.checkpoint import load_checkpoint as _load
+
+    return _load(path, **kwargs)
