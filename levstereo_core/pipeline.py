@@ -1,0 +1,242 @@
+"""One request for a disparity at ``t_d``: slice → fuse → stack → match. The same code runs online (fusion_node),
+offline (``levstereo eval``) and in training data loaders, so the three can never disagree.
+
+Flow (see shared/spec/architecture.md)::
+
+    left/right event windows (SBN: the N events before t_d, or SBT: a time window)
+      → crop both to their common time range (official protocol)
+      → bth / bth_single: fictitious events merged into both streams          (events → events)
+      → representations.build(...)                                            (events → (C,H,W) stacks)
+      → vsh: random patterns written into both stacks                         (stacks → stacks)
+      → backbone.predict(left, right, hints)  (guided / concat use the hints)  (stacks → (H,W) disparity)
+
+A scan older than ``max_scan_age_ns`` (or none at all) disables the LiDAR part for that request; the result says
+why, so callers can log and count it.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from levstereo_core.config import param
+from levstereo_core.events import Events
+
+FUSION_METHODS = ("none", "bth", "bth_single", "vsh", "guided", "concat", "guided_concat")
+EVENT_METHODS = ("bth", "bth_single")  # act on the raw streams
+STACK_METHODS = ("vsh",)  # act on the stacks
+BACKBONE_METHODS = ("guided", "concat", "guided_concat")  # hints go into the backbone
+REPRESENTATION_NAMES = ("histogram", "mdes", "concentration", "voxelgrid", "tore", "timesurface", "ergo12", "tencode")
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """What a request does. Defaults follow the paper's evaluation protocol (SBN, N = 500 000)."""
+
+    method: str = param("bth", "fusion strategy", choices=FUSION_METHODS)
+    representation: str = param("mdes", "event representation fed to the backbone", choices=REPRESENTATION_NAMES)
+    slicing: str = param("sbn", "event window: sbn = the N events before t_d, sbt = a fixed time window",
+                         choices=("sbn", "sbt"))
+    num_events: int = param(500_000, "SBN: events per camera and request (paper: 500 000)")
+    window_ns: int = param(50_000_000, "SBT: window length before t_d in ns")
+    crop_common_range: bool = param(True, "crop both windows to their common time range (official protocol)")
+    max_scan_age_ns: int = param(250_000_000, "older LiDAR scans are not used (falls back to no fusion)")
+    seed: int = param(42, "seed of the hallucination random patterns (paper scripts: 42)")
+
+
+@dataclass
+class FusionResult:
+    """The outcome of one request."""
+
+    t_d: int
+    disparity: np.ndarray | None  # (H, W) float32, 0 = invalid; None if the request could not be served
+    method_requested: str
+    method_applied: str  # "none" when the LiDAR part was skipped (no scan / too old)
+    scan_age_ns: int | None = None
+    fallback_reason: str = ""  # why the LiDAR part was skipped, empty if it was applied
+    events_left: int = 0
+    events_right: int = 0
+    hallucinated_left: int = 0
+    hallucinated_right: int = 0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    left_stack: np.ndarray | None = None
+    right_stack: np.ndarray | None = None
+
+
+class RequestRejected(RuntimeError):
+    """A request that cannot be served (no events yet, t_d outside the history …); the message says why."""
+
+
+def window_from_events(events: Events, t_d: int, config: FusionConfig) -> Events:
+    """The event window of a request from a time-sorted batch (offline use; histories slice themselves)."""
+    before = events.slice_time(None, t_d)
+    if config.slicing == "sbn":
+        return before[max(0, len(before) - config.num_events):]
+    return before.slice_time(t_d - config.window_ns, None)
+
+
+def window_from_history(history, t_d: int, config: FusionConfig) -> Events:
+    """The event window of a request from an ``EventHistory``."""
+    if config.slicing == "sbn":
+        return history.slice_by_count(t_d, config.num_events)
+    return history.slice_by_time(t_d, config.window_ns)
+
+
+def crop_to_common_range(left: Events, right: Events) -> tuple[Events, Events]:
+    """Keep only events inside ``[max(t_min), min(t_max)]`` of the two windows (official protocol, §1)."""
+    if len(left) == 0 or len(right) == 0:
+        return left, right
+    lo = max(left.t_min, right.t_min)
+    hi = min(left.t_max, right.t_max)
+    return left.slice_time(lo, hi + 1), right.slice_time(lo, hi + 1)
+
+
+class FusionPipeline:
+    """Serves disparity requests for one rectified stereo pair.
+
+    Args:
+        config: what to do per request.
+        height, width: sensor size of the rectified pair.
+        backbone: an object with ``predict(left_stack, right_stack, hints=None)`` (see ``levstereo_core.backbones``).
+        bth_config, vsh_config, representation_params: per-stage settings (None = paper defaults).
+    """
+
+    def __init__(self, config: FusionConfig, height: int, width: int, backbone, *, bth_config=None,
+                 vsh_config=None, representation_params: dict | None = None):
+        from levstereo_core import hallucination
+
+        if config.method not in FUSION_METHODS:
+            raise ValueError(f"unknown fusion method {config.method!r}; choose one of {', '.join(FUSION_METHODS)}")
+        self.config = config
+        self.height = int(height)
+        self.width = int(width)
+        self.backbone = backbone
+        self.representation_params = dict(representation_params or {})
+        base_bth = bth_config or hallucination.BTHConfig()
+        self.bth_config = replace(base_bth, mode="single" if config.method == "bth_single" else "repeated")
+        self.vsh_config = vsh_config or self._default_vsh_config(hallucination)
+        self._rng = np.random.default_rng(config.seed)
+
+    def _default_vsh_config(self, hallucination):
+        from levstereo_core import representations
+
+        rule = "percentile" if representations.uses_percentile_range(self._stack_name()) else "minmax"
+        return replace(hallucination.VSHConfig(), value_range=rule)
+
+    def _stack_name(self) -> str:
+        # VSH on Concentration acts on its MDES input stack, before the network (official protocol §4).
+        return "mdes" if self.config.representation == "concentration" else self.config.representation
+
+    # ------------------------------------------------------------------------------------------- stages
+    def build_stack(self, events: Events) -> np.ndarray:
+        from levstereo_core import representations
+
+        return representations.build(self._stack_name(), events, self.height, self.width, **self.representation_params)
+
+    def finish_stack(self, stack: np.ndarray) -> np.ndarray:
+        """Turn the (possibly hallucinated) input stack into the backbone's input."""
+        if self.config.representation != "concentration":
+            return stack
+        from levstereo_core.representations import concentration
+
+        return concentration.concentrate(stack, **self.representation_params)
+
+    def scan_usable(self, hints, t_d: int) -> tuple[bool, int | None, str]:
+        """Whether a hint map may be used for a request at t_d: (usable, age_ns, reason if not)."""
+        if hints is None:
+            return False, None, "no LiDAR scan received yet"
+        age = int(t_d) - int(hints.t_z)
+        if age < 0:
+            return False, age, f"scan is {-age / 1e6:.1f} ms in the future of t_d"
+        if age > self.config.max_scan_age_ns:
+            return False, age, f"scan is {age / 1e6:.1f} ms old (max_scan_age {self.config.max_scan_age_ns / 1e6:.1f} ms)"
+        if not np.any(hints.disparity > 0):
+            return False, age, "scan has no point inside the image"
+        return True, age, ""
+
+    # ------------------------------------------------------------------------------------------- request
+    def run(self, left: Events, right: Events, hints, t_d: int, *, keep_stacks: bool = False) -> FusionResult:
+        """Serve one request from the two event windows (already sliced for t_d) and the latest hint map.
+
+        ``hints`` is a ``levstereo_core.geometry.HintMap`` (disparity (H,W) float32 + t_z) or None.
+        Raises :class:`RequestRejected` when there are no events to match.
+        """
+        from levstereo_core import hallucination
+
+        cfg = self.config
+        timings: dict[str, float] = {}
+        if len(left) == 0 or len(right) == 0:
+            raise RequestRejected(
+                f"no events before t_d={t_d} ns (left {len(left)}, right {len(right)})"
+            )
+        if cfg.crop_common_range:
+            left, right = crop_to_common_range(left, right)
+        result = FusionResult(t_d=int(t_d), disparity=None, method_requested=cfg.method, method_applied="none")
+        usable, age, reason = (False, None, "") if cfg.method == "none" else self.scan_usable(hints, t_d)
+        result.scan_age_ns = age
+        if cfg.method != "none" and not usable:
+            result.fallback_reason = reason
+        method = cfg.method if usable else "none"
+        result.method_applied = method
+        n_left, n_right = len(left), len(right)
+
+        t0 = time.perf_counter()
+        if method in EVENT_METHODS:
+            left, right = hallucination.bth(left, right, hints.disparity, t_z=int(hints.t_z),
+                                            config=self.bth_config, rng=self._rng)
+        t1 = time.perf_counter()
+        left_stack = self.build_stack(left)
+        right_stack = self.build_stack(right)
+        t2 = time.perf_counter()
+        if method in STACK_METHODS:
+            left_stack, right_stack = hallucination.vsh(left_stack, right_stack, hints.disparity,
+                                                        config=self.vsh_config, rng=self._rng)
+        left_stack = self.finish_stack(left_stack)
+        right_stack = self.finish_stack(right_stack)
+        t3 = time.perf_counter()
+        backbone_hints = hints.disparity if method in BACKBONE_METHODS else None
+        disparity = self.backbone.predict(left_stack, right_stack, hints=backbone_hints)
+        t4 = time.perf_counter()
+
+        timings.update(bth=(t1 - t0) * 1e3, stack=(t2 - t1) * 1e3, vsh=(t3 - t2) * 1e3, backbone=(t4 - t3) * 1e3,
+                       total=(t4 - t0) * 1e3)
+        result.disparity = np.asarray(disparity, dtype=np.float32)
+        result.events_left, result.events_right = n_left, n_right
+        result.hallucinated_left, result.hallucinated_right = len(left) - n_left, len(right) - n_right
+        result.timings_ms = timings
+        if keep_stacks:
+            result.left_stack, result.right_stack = left_stack, right_stack
+        return result
+
+
+class ScanBuffer:
+    """The most recent LiDAR hint maps, to pick "the latest scan at or before t_d" for any requested t_d."""
+
+    def __init__(self, capacity: int = 16):
+        if capacity < 1:
+            raise ValueError("ScanBuffer capacity must be >= 1")
+        self.capacity = capacity
+        self._scans: list = []  # sorted by t_z
+
+    def __len__(self) -> int:
+        return len(self._scans)
+
+    def add(self, hint_map) -> None:
+        """Insert a hint map (anything with ``t_z``), keeping time order and the newest ``capacity`` scans."""
+        t_z = int(hint_map.t_z)
+        i = len(self._scans)
+        while i > 0 and int(self._scans[i - 1].t_z) > t_z:
+            i -= 1
+        self._scans.insert(i, hint_map)
+        del self._scans[: max(0, len(self._scans) - self.capacity)]
+
+    def latest_at(self, t_d: int):
+        """The newest scan with ``t_z <= t_d``, or None."""
+        for scan in reversed(self._scans):
+            if int(scan.t_z) <= int(t_d):
+                return scan
+        return None
+
+    def clear(self) -> None:
+        self._scans.clear()

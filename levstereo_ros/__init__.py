@@ -1,0 +1,1 @@
+"""levstereo_ros: thin rclpy nodes over levstereo_core, and message <-> numpy conversion."""

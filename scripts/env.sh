@@ -1,0 +1,14 @@
+# Source me (bash): the environment of this workspace — venv, colcon install prefix, ROS isolation for tests.
+_ls_root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+export PATH="$_ls_root/.venv/bin:$PATH"
+# install/setup.bash replaces AMENT_PREFIX_PATH with the workspace prefixes; the venv is the prefix of every
+# ROS wheel (rclpy, sensor_msgs …), so it is added back behind them.
+if [ -f "$_ls_root/install/setup.bash" ]; then
+  # shellcheck disable=SC1091
+  COLCON_CURRENT_PREFIX="$_ls_root/install" . "$_ls_root/install/setup.bash"
+fi
+export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$_ls_root/.venv"
+export PYTHONPATH="$_ls_root${PYTHONPATH:+:$PYTHONPATH}"
+export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$_ls_root/.cache/numba}"
+export MPLBACKEND=Agg
+unset _ls_root
