@@ -1,0 +1,1 @@
+"""Offline evaluation: the paper's experiments (tables, LiDAR-offset sweep, qualitative panels) as a command."""
