@@ -1,0 +1,428 @@
+"""Back-in-Time Hallucination (BTH): fictitious raw events inserted into both event streams.
+
+For every visible LiDAR hint ``(x, y, D)`` and each of its ``K`` copies, a ``patch × patch`` block of events is
+written at ``(x + dx, y + dy)`` in the left stream and at ``(x_c + dx, y + dy)`` in the right stream, with the same
+timestamp and polarity in both (``x_c = x − round(D)`` without splatting, round half to even as the official
+numba ``round``). A patch pixel outside the left image gives no event; one whose right column is outside the
+image gives a left-only event (the official "known left-side occlusion").
+
+Modes (:class:`BTHConfig`, defaults = the paper's evaluation scripts, official ``h-mdes``):
+
+* ``repeated`` (paper "BTH"): B = 12 slots over the conservative window ``[t−, t+]`` (``t− = max`` of the two
+  first timestamps, ``t+ = min`` of the two last), slot times ``t_b = t− + (2^b − 1)/2^b · (t+ − t−)``,
+  b = 1 … B, rounded to the nearest ns (half to even); every hint goes to one uniformly random slot.
+  ``official_timing=True`` reproduces the code instead of the paper formula: slots 1 … B−1 shifted by −1 µs and
+  the last slot exactly at ``t+`` (spec §8.2).
+* ``single`` (paper "BTH single", official ``h-naive``): every hint at one time τ: the scan time ``t_z``
+  (``single_time="scan"``) or the requested time = the end of the window ``t+`` (``"window_end"``, the official
+  ``max``), minus 1 µs with ``official_timing``. τ is clamped to ``t+``.
+
+Stale scans (``t_z < t_d``). Single mode places the block at ``t_z`` (the paper: the fictitious events are as
+old as the scan that produced them). If ``t_z < t−`` the block is prepended before all real events
+(``stale_scan="prepend"``, the official behaviour, spec §2.6: it stretches the window) or clamped to ``t−``
+(``"clamp"``). Repeated mode — our documented choice — follows the official code by default and ignores the scan
+age (``repeated_stale="ignore"``: the slots always span ``[t−, t+]``, spec §2.7, so BTH numbers are comparable
+across offsets); ``"until_scan"`` instead spans ``[t−, min(t+, max(t_z, t−))]`` so no fictitious event is newer
+than its scan (a scan older than the window collapses all slots to ``t−``).
+
+Where we differ from the official code (intentionally, the paper's intent):
+
+* the merge is sorted: each fictitious block goes *after* every real event with ``t <= τ`` (the official
+  insertion index is one too early and leaves the stream locally unsorted, spec §8.4);
+* all randomness comes from the passed ``numpy.random.Generator`` (the official slot map and polarities use the
+  unseeded numba RNG, spec §8.11); draws: slots, then per-point copy counts (if a range), then polarities;
+* with ``uniform_polarities=False`` each copy draws fresh polarities, as the official code; with True (default)
+  the same pattern is reused for all K copies, so the K copies are exact duplicates (spec §8.3).
+
+Speed by design: hints are extracted once, occlusion is tested on the hint list, all fictitious events of all
+slots are generated in one numba pass directly into slot order (a counting sort: slot times are increasing),
+and each stream gets ONE O(N + M) merge made of B + 1 contiguous copies (binary search per slot). There is no
+fused "stack from merged stream" path: the materialised merge is already memory-bandwidth bound.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from levstereo_core.config import ConfigError, param
+from levstereo_core.events import Events
+from levstereo_core.geometry import HintMap, hint_points
+from levstereo_core.jit import kernel
+from levstereo_core.occlusion import visible_hints
+
+__all__ = ["BTHConfig", "BTHError", "bth", "slot_times", "window"]
+
+_SPLAT = {"none": 0, "spatial": 1, "temporal": 2}
+
+
+class BTHError(ValueError):
+    """BTH cannot run on this input (empty streams for a windowed mode, missing scan time, bad hints)."""
+
+
+@dataclass(frozen=True)
+class BTHConfig:
+    """Back-in-Time Hallucination settings (defaults = the paper's evaluation: official ``h-mdes``)."""
+
+    mode: str = param("repeated", "repeated = paper BTH (B slots back in time); single = one timestamp",
+                      choices=("repeated", "single"))
+    num_slots: int = param(12, "B: number of injection slots in repeated mode")
+    copies: int = param(2, "K: fictitious copies per hint and patch pixel (minimum of the range if copies_max)")
+    copies_max: int = param(0, "0 = always K copies; else K per hint uniform in [copies, copies_max] (official 'a:b')")
+    patch_size: int = param(3, "odd patch side around each hint (1, 3, 5 ...)")
+    uniform_patch: bool = param(False, "one polarity for the whole patch instead of one per patch pixel")
+    uniform_polarities: bool = param(True, "reuse a hint's polarity pattern for all its copies")
+    mask_occlusions: bool = param(True, "drop hints rejected by the occlusion heuristic")
+    splatting: str = param("none", "sub-pixel disparity: none = round; spatial = split copies over floor/ceil "
+                           "columns; temporal = choose floor/ceil per slot time", choices=("none", "spatial", "temporal"))
+    single_time: str = param("scan", "single mode timestamp: scan = t_z; window_end = the requested time t+",
+                             choices=("scan", "window_end"))
+    stale_scan: str = param("prepend", "single mode with t_z < t-: prepend the block at t_z (official) or clamp "
+                            "it to t-", choices=("prepend", "clamp"))
+    repeated_stale: str = param("ignore", "repeated mode and scan age: ignore (official, slots over [t-, t+]) or "
+                                "until_scan (slots over [t-, min(t+, t_z)])", choices=("ignore", "until_scan"))
+    official_timing: bool = param(False, "official code timing: slots 1..B-1 and single mode shifted by "
+                                  "-official_shift_ns, last slot at t+ (paper formula otherwise)")
+    official_shift_ns: int = param(1000, "the official -1 us shift, in ns")
+    count_mode: str = param("add", "add = fictitious events on top of the N real ones (official); keep_total = "
+                            "drop as many of the oldest real events per stream", choices=("add", "keep_total"))
+
+    def __post_init__(self) -> None:
+        if self.num_slots < 1:
+            raise ConfigError(f"BTHConfig.num_slots must be >= 1, got {self.num_slots}")
+        if self.num_slots > 62:
+            raise ConfigError(f"BTHConfig.num_slots must be <= 62 (2^b in int64), got {self.num_slots}")
+        if self.copies < 0:
+            raise ConfigError(f"BTHConfig.copies must be >= 0, got {self.copies}")
+        if self.copies_max and self.copies_max < self.copies:
+            raise ConfigError(f"BTHConfig.copies_max {self.copies_max} < copies {self.copies}")
+        if self.patch_size < 1 or self.patch_size % 2 == 0:
+            raise ConfigError(f"BTHConfig.patch_size must be odd and >= 1, got {self.patch_size}")
+        for name, choices in (("mode", ("repeated", "single")), ("splatting", tuple(_SPLAT)),
+                              ("single_time", ("scan", "window_end")), ("stale_scan", ("prepend", "clamp")),
+                              ("repeated_stale", ("ignore", "until_scan")), ("count_mode", ("add", "keep_total"))):
+            if getattr(self, name) not in choices:
+                raise ConfigError(f"BTHConfig.{name}: {getattr(self, name)!r} is not one of {choices}")
+        if self.official_shift_ns < 0:
+            raise ConfigError(f"BTHConfig.official_shift_ns must be >= 0, got {self.official_shift_ns}")
+
+
+# ---------------------------------------------------------------------------------------------- timing
+def _round_half_even_ratio(num: int, den: int) -> int:
+    q, r = divmod(num, den)
+    if 2 * r > den or (2 * r == den and q % 2 == 1):
+        q += 1
+    return q
+
+
+def slot_times(t_minus: int, t_plus: int, num_slots: int = 12, *, official: bool = False,
+               shift_ns: int = 1000) -> np.ndarray:
+    """Repeated-injection slot times (int64 ns), non-decreasing.
+
+    Paper: ``t_b = t− + round((2^b − 1)/2^b · (t+ − t−))`` for b = 1 … B (round half to even, exact integers).
+    ``official``: the same for b = 1 … B−1 minus ``shift_ns``, and ``t_B = t+``.
+    """
+    t_minus, t_plus = int(t_minus), int(t_plus)
+    length = t_plus - t_minus
+    if length < 0:
+        raise BTHError(f"empty window: t+ {t_plus} < t- {t_minus}")
+    out = np.empty(num_slots, dtype=np.int64)
+    for b in range(1, num_slots + 1):
+        t = t_minus + _round_half_even_ratio(length * ((1 << b) - 1), 1 << b)
+        if official:
+            t = t_plus if b == num_slots else t - int(shift_ns)
+        out[b - 1] = t
+    return out
+
+
+def window(left: Events, right: Events) -> tuple[int, int]:
+    """The conservative common range ``(t−, t+)`` of two non-empty sorted streams."""
+    if len(left) == 0 or len(right) == 0:
+        raise BTHError(
+            f"BTH needs events in both streams to define its window (left has {len(left)}, right {len(right)})"
+        )
+    t_minus = max(int(left.t[0]), int(right.t[0]))
+    t_plus = min(int(left.t[-1]), int(right.t[-1]))
+    if t_plus < t_minus:
+        raise BTHError(f"the two streams do not overlap in time (t- = {t_minus} ns > t+ = {t_plus} ns)")
+    return t_minus, t_plus
+
+
+def _single_time(config: BTHConfig, t_z: int | None, left: Events, right: Events) -> tuple[int, int, int]:
+    """(τ, t−, t+) for single mode."""
+    shift = config.official_shift_ns if config.official_timing else 0
+    if config.single_time == "window_end":
+        t_minus, t_plus = window(left, right)
+        return t_plus - shift, t_minus, t_plus
+    if t_z is None:
+        raise BTHError("single mode with single_time='scan' needs the scan time t_z")
+    tau = int(t_z) - shift
+    if len(left) and len(right):
+        t_minus, t_plus = window(left, right)
+    else:  # one stream empty: no window to clamp to, the block is simply the stream content at t_z
+        t_minus = t_plus = tau
+    tau = min(tau, t_plus)
+    if tau < t_minus and config.stale_scan == "clamp":
+        tau = t_minus
+    return tau, t_minus, t_plus
+
+
+def _repeated_times(config: BTHConfig, t_z: int | None, left: Events, right: Events):
+    t_minus, t_plus = window(left, right)
+    hi = t_plus
+    if config.repeated_stale == "until_scan":
+        if t_z is None:
+            raise BTHError("repeated_stale='until_scan' needs the scan time t_z")
+        hi = min(t_plus, max(int(t_z), t_minus))
+    times = slot_times(t_minus, hi, config.num_slots, official=config.official_timing,
+                       shift_ns=config.official_shift_ns)
+    if config.official_timing and hi != t_plus:
+        times[-1] = hi
+    return times, t_minus, t_plus
+
+
+# ---------------------------------------------------------------------------------------------- kernels
+@kernel
+def _right_column(x, d, f, splat, k, copies, r):
+    """Right-view centre column for copy ``k`` of a hint (see the splatting modes)."""
+    d_round = np.int64(np.rint(d))
+    if splat == 0:
+        return x - d_round
+    d0 = np.int64(np.floor(d))
+    d1 = np.int64(np.ceil(d))
+    if splat == 1:  # spatial: the first K0 copies at floor, the K1 = round(f·K) others at ceil
+        k1 = np.int64(np.rint(f * copies))
+        return x - d0 if k < copies - k1 else x - d1
+    # temporal: all copies of this slot at one neighbour, chosen by the slot's normalised time r
+    if 1.0 - f >= f:
+        return x - d1 if r < f else x - d0
+    return x - d0 if r < 1.0 - f else x - d1
+
+
+@kernel
+def _count_events(xs, ys, ds, slots, copies, slot_r, splat, half, height, width, count_l, count_r):
+    for i in range(xs.shape[0]):
+        x = np.int64(xs[i])
+        y = np.int64(ys[i])
+        d = np.float64(ds[i])
+        f = d - np.floor(d)
+        s = slots[i]
+        K = np.int64(copies[i])
+        for k in range(K):
+            xc = _right_column(x, d, f, splat, k, K, slot_r[s])
+            for dy in range(-half, half + 1):
+                ly = y + dy
+                if ly < 0 or ly > height - 1:
+                    continue
+                for dx in range(-half, half + 1):
+                    lx = x + dx
+                    if lx < 0 or lx > width - 1:
+                        continue
+                    count_l[s] += 1
+                    rx = xc + dx
+                    if rx >= 0 and rx <= width - 1:
+                        count_r[s] += 1
+
+
+@kernel
+def _write_events(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height, width, pol,
+                  cur_l, cur_r, lx_out, ly_out, lt_out, lp_out, rx_out, ry_out, rt_out, rp_out):
+    """Write every fictitious event at its slot's cursor (cursors start at the slot offsets)."""
+    pa = pol.shape[1]  # 1 = pattern shared by the copies, else one per copy
+    pb = pol.shape[2]  # 1 = one polarity per patch, else one per patch pixel
+    side = 2 * half + 1
+    for i in range(xs.shape[0]):
+        x = np.int64(xs[i])
+        y = np.int64(ys[i])
+        d = np.float64(ds[i])
+        f = d - np.floor(d)
+        s = slots[i]
+        t = slot_t[s]
+        K = np.int64(copies[i])
+        for k in range(K):
+            xc = _right_column(x, d, f, splat, k, K, slot_r[s])
+            ka = k if pa > 1 else 0
+            for dy in range(-half, half + 1):
+                ly = y + dy
+                if ly < 0 or ly > height - 1:
+                    continue
+                for dx in range(-half, half + 1):
+                    lx = x + dx
+                    if lx < 0 or lx > width - 1:
+                        continue
+                    j = (dy + half) * side + (dx + half) if pb > 1 else 0
+                    p = pol[i, ka, j]
+                    c = cur_l[s]
+                    lx_out[c] = lx
+                    ly_out[c] = ly
+                    lt_out[c] = t
+                    lp_out[c] = p
+                    cur_l[s] = c + 1
+                    rx = xc + dx
+                    if rx >= 0 and rx <= width - 1:
+                        c = cur_r[s]
+                        rx_out[c] = rx
+                        ry_out[c] = ly
+                        rt_out[c] = t
+                        rp_out[c] = p
+                        cur_r[s] = c + 1
+
+
+@kernel
+def _merge(real_x, real_y, real_t, real_p, start, fake_x, fake_y, fake_t, fake_p, slot_t, slot_off,
+           out_x, out_y, out_t, out_p):
+    """Merge the sorted fictitious events (slot blocks) into ``real[start:]``; each block after real t <= τ.
+
+    Returns the index of the first time decrease found in the real stream (−1 if sorted).
+    """
+    n_real = real_t.shape[0]
+    src = start
+    dst = 0
+    unsorted_at = -1
+    for s in range(slot_t.shape[0]):
+        a = slot_off[s]
+        b = slot_off[s + 1]
+        if b == a:
+            continue
+        # first real index with t > τ (binary search in real[src:])
+        lo = src
+        hi = n_real
+        tau = slot_t[s]
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if real_t[mid] <= tau:
+                lo = mid + 1
+            else:
+                hi = mid
+        m = lo - src
+        out_x[dst:dst + m] = real_x[src:lo]
+        out_y[dst:dst + m] = real_y[src:lo]
+        out_t[dst:dst + m] = real_t[src:lo]
+        out_p[dst:dst + m] = real_p[src:lo]
+        dst += m
+        src = lo
+        nb = b - a
+        out_x[dst:dst + nb] = fake_x[a:b]
+        out_y[dst:dst + nb] = fake_y[a:b]
+        out_t[dst:dst + nb] = fake_t[a:b]
+        out_p[dst:dst + nb] = fake_p[a:b]
+        dst += nb
+    m = n_real - src
+    out_x[dst:dst + m] = real_x[src:]
+    out_y[dst:dst + m] = real_y[src:]
+    out_t[dst:dst + m] = real_t[src:]
+    out_p[dst:dst + m] = real_p[src:]
+    # sortedness of the input is a precondition of the binary search; check it cheaply on the output
+    for i in range(1, out_t.shape[0]):
+        if out_t[i] < out_t[i - 1]:
+            unsorted_at = i
+            break
+    return unsorted_at
+
+
+# ---------------------------------------------------------------------------------------------- API
+def _unpack_hints(hints, t_z):
+    if isinstance(hints, HintMap):
+        return hints.disparity, (hints.t_z if t_z is None else int(t_z))
+    disparity = np.asarray(hints)
+    if disparity.ndim != 2:
+        raise BTHError(f"hints must be an (H, W) disparity map or a HintMap, got shape {disparity.shape}")
+    return disparity, (None if t_z is None else int(t_z))
+
+
+def _merge_stream(real: Events, fake, slot_t, slot_off, drop: int, side: str) -> Events:
+    fx, fy, ft, fp = fake
+    start = min(int(drop), len(real))
+    n_out = len(real) - start + ft.shape[0]
+    out_x = np.empty(n_out, dtype=np.uint16)
+    out_y = np.empty(n_out, dtype=np.uint16)
+    out_t = np.empty(n_out, dtype=np.int64)
+    out_p = np.empty(n_out, dtype=np.int8)
+    bad = _merge(real.x, real.y, real.t, real.p, start, fx, fy, ft, fp, slot_t, slot_off,
+                 out_x, out_y, out_t, out_p)
+    if bad >= 0:
+        raise BTHError(f"the {side} event stream is not time-sorted (time decreases near merged index {bad}); "
+                       "BTH needs sorted input")
+    return Events(x=out_x, y=out_y, t=out_t, p=out_p)
+
+
+def bth(left: Events, right: Events, hints, *, t_z: int | None = None, config: BTHConfig | None = None,
+        rng: np.random.Generator | None = None) -> tuple[Events, Events]:
+    """Back-in-Time Hallucination on a stereo pair of time-sorted event batches.
+
+    Args:
+        left, right: time-sorted :class:`Events` of the rectified left and right cameras.
+        hints: (H, W) float32 left-view disparity (0 = no hint; NaN/inf ignored) or a :class:`HintMap`.
+        t_z: LiDAR scan time in ns (taken from the HintMap when omitted); needed by single mode "scan".
+        config: :class:`BTHConfig` (default: the paper's repeated BTH, B=12, K=2, 3×3).
+        rng: the generator for slots and polarities (default ``numpy.random.default_rng(0)``: deterministic).
+
+    Returns:
+        ``(left, right)``: new, strictly time-sorted batches = real events (all of them with ``count_mode="add"``)
+        merged with the fictitious ones (each block after the real events with the same or earlier time).
+    """
+    config = config or BTHConfig()
+    rng = np.random.default_rng(0) if rng is None else rng
+    disparity, t_z = _unpack_hints(hints, t_z)
+    height, width = disparity.shape
+    if width > 65535 or height > 65535:
+        raise BTHError(f"hint map {width}x{height} exceeds the uint16 event coordinate range")
+
+    xs, ys, ds = hint_points(disparity)
+    if config.mask_occlusions and xs.shape[0]:
+        keep = visible_hints(xs, ys, ds, height, width)
+        if not keep.all():
+            xs, ys, ds = xs[keep], ys[keep], ds[keep]
+    n_pts = xs.shape[0]
+    if n_pts == 0:  # nothing to hallucinate: the inputs are returned as they are (batches are immutable)
+        return left, right
+
+    if config.mode == "repeated":
+        times, t_minus, t_plus = _repeated_times(config, t_z, left, right)
+        slots = rng.integers(0, config.num_slots, size=n_pts, dtype=np.int64)
+    else:
+        tau, t_minus, t_plus = _single_time(config, t_z, left, right)
+        times = np.array([tau], dtype=np.int64)
+        slots = np.zeros(n_pts, dtype=np.int64)
+    # counting sort by slot requires slot times in increasing order: relabel slots by time rank if needed
+    if times.shape[0] > 1 and np.any(times[1:] < times[:-1]):
+        order = np.argsort(times, kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(order.shape[0])
+        times = times[order]
+        slots = rank[slots]
+    length = t_plus - t_minus
+    slot_r = ((times - t_minus) / length) if length > 0 else np.ones(times.shape[0])
+    slot_r = np.ascontiguousarray(slot_r, dtype=np.float64)
+
+    if config.copies_max:
+        copies = rng.integers(config.copies, config.copies_max + 1, size=n_pts, dtype=np.int32)
+        max_copies = config.copies_max
+    else:
+        copies = np.full(n_pts, config.copies, dtype=np.int32)
+        max_copies = config.copies
+    area = config.patch_size * config.patch_size
+    pol_shape = (n_pts, 1 if config.uniform_polarities else max(max_copies, 1), 1 if config.uniform_patch else area)
+    pol = rng.integers(0, 2, size=pol_shape, dtype=np.int8)
+
+    splat = _SPLAT[config.splatting]
+    half = (config.patch_size - 1) // 2
+    n_slots = times.shape[0]
+    count_l = np.zeros(n_slots, dtype=np.int64)
+    count_r = np.zeros(n_slots, dtype=np.int64)
+    _count_events(xs, ys, ds, slots, copies, slot_r, splat, half, height, width, count_l, count_r)
+    off_l = np.zeros(n_slots + 1, dtype=np.int64)
+    off_r = np.zeros(n_slots + 1, dtype=np.int64)
+    np.cumsum(count_l, out=off_l[1:])
+    np.cumsum(count_r, out=off_r[1:])
+    m_l, m_r = int(off_l[-1]), int(off_r[-1])
+    fake_l = (np.empty(m_l, np.uint16), np.empty(m_l, np.uint16), np.empty(m_l, np.int64), np.empty(m_l, np.int8))
+    fake_r = (np.empty(m_r, np.uint16), np.empty(m_r, np.uint16), np.empty(m_r, np.int64), np.empty(m_r, np.int8))
+    if m_l:
+        _write_events(xs, ys, ds, slots, copies, slot_r, times, splat, half, height, width, pol,
+                      off_l[:-1].copy(), off_r[:-1].copy(), *fake_l, *fake_r)
+
+    keep_total = config.count_mode == "keep_total"
+    out_left = _merge_stream(left, fake_l, times, off_l, m_l if keep_total else 0, "left")
+    out_right = _merge_stream(right, fake_r, times, off_r, m_r if keep_total else 0, "right")
+    return out_left, out_right

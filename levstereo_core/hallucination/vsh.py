@@ -1,0 +1,231 @@
+"""Virtual Stack Hallucination (VSH): identical random patterns blended into the left and right stacks.
+
+For every LiDAR hint ``(x, y, D)`` (row-major scan, later points blend over earlier ones) and every channel, a
+random value ``r ~ U[S−, S+)`` (one per point and channel with ``uniform_patch``, else one per patch pixel too)
+is blended into the ``patch × patch`` neighbourhood, ``α`` = ``alpha``:
+
+* left ``(x+dx, y+dy)``: ``L ← α·r + (1 − α)·L``;
+* right, without splatting, column ``x − round(D) + dx``: ``R ← α·r + (1 − α)·R``;
+* right, with splatting (``f = D − floor(D)``), columns ``x − floor(D) + dx`` and ``x − ceil(D) + dx``:
+  ``R ← (α·r + (1 − α)·R)·(1 − f) + R·f`` and ``R ← (α·r + (1 − α)·R)·f + R·(1 − f)``
+  (i.e. ``R ← R + α(1 − f)(r − R)`` and ``R ← R + α f (r − R)``; the second is skipped if out of the image);
+* occluded hint (occlusion heuristic): the right view is left unchanged and the left gets the right content at
+  the match, ``L ← α·R_match + (1 − α)·L`` with ``R_match = (1 − f)·R[floor col] + f·R[ceil col]`` (splatting) or
+  ``R[round col]``;
+* right column outside the image (known left-side occlusion): left only, ``L ← α·r + (1 − α)·L``.
+
+Value range: ``"minmax"`` = min/max over both whole stacks (official, all representations except the voxel grid),
+``"percentile"`` = min of the two views' 5th and max of their 95th percentiles of the non-zero values (official,
+voxel grid; see ``levstereo_core.representations.uses_percentile_range``). A view without non-zero values is
+ignored; if neither has any, the min/max rule is used (the official code would crash). ``fixed_range`` skips the
+data pass.
+
+Official bugs fixed here (spec §8.8): without splatting the official bounds check tests ``x − floor(D) + dx`` but
+writes/reads ``x − round(D) + dx``, which can be column −1 (numba wraps it to the last column): we test the column
+we use. In the occluded+splatting branch the official code reads ``x − ceil(D) + dx`` unchecked: when it is outside
+we use the in-image neighbour only. The official right update for occluded points, ``(0·r + 1·R)(1−f) + R·f``, is
+``R`` up to rounding; we leave ``R`` exactly unchanged. Random values come from the passed Generator (the
+official code uses the unseeded numba RNG).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from levstereo_core.config import ConfigError, param
+from levstereo_core.geometry import HintMap, hint_points
+from levstereo_core.jit import kernel
+from levstereo_core.occlusion import visible_hints
+
+__all__ = ["VSHConfig", "VSHError", "vsh", "value_range"]
+
+
+class VSHError(ValueError):
+    """VSH cannot run on this input (shape mismatch between stacks and hints)."""
+
+
+@dataclass(frozen=True)
+class VSHConfig:
+    """Virtual Stack Hallucination settings (defaults = the paper's evaluation scripts)."""
+
+    patch_size: int = param(3, "odd patch side around each hint")
+    uniform_patch: bool = param(True, "one random value per hint and channel (else one per patch pixel)")
+    alpha: float = param(0.5, "blending factor: new = alpha * pattern + (1 - alpha) * old")
+    splatting: bool = param(True, "split the right-view write over the floor/ceil columns of the disparity")
+    mask_occlusions: bool = param(True, "occluded hints copy right content into the left instead of a pattern")
+    range_rule: str = param("minmax", "value range: minmax of both stacks, or percentile of non-zero values "
+                            "(voxel grids)", choices=("minmax", "percentile"))
+    percentile_low: float = param(5.0, "lower percentile of the percentile rule")
+    percentile_high: float = param(95.0, "upper percentile of the percentile rule")
+    fixed_range: tuple[float, ...] = param((), "(low, high) to use instead of a data-driven range; () = data")
+
+    def __post_init__(self) -> None:
+        if self.patch_size < 1 or self.patch_size % 2 == 0:
+            raise ConfigError(f"VSHConfig.patch_size must be odd and >= 1, got {self.patch_size}")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ConfigError(f"VSHConfig.alpha must be in [0, 1], got {self.alpha}")
+        if self.range_rule not in ("minmax", "percentile"):
+            raise ConfigError(f"VSHConfig.range_rule: {self.range_rule!r} is not 'minmax' or 'percentile'")
+        if len(self.fixed_range) not in (0, 2):
+            raise ConfigError(f"VSHConfig.fixed_range must be () or (low, high), got {self.fixed_range}")
+        if not 0.0 <= self.percentile_low <= self.percentile_high <= 100.0:
+            raise ConfigError("VSHConfig percentiles must satisfy 0 <= low <= high <= 100")
+
+
+# ---------------------------------------------------------------------------------------------- range
+@kernel
+def _copy_minmax(src, dst):
+    """dst[:] = src[:] (1-D float32) and return (min, max) of src in the same pass."""
+    lo = np.float32(np.inf)
+    hi = np.float32(-np.inf)
+    for i in range(src.shape[0]):
+        v = src[i]
+        dst[i] = v
+        lo = min(lo, v)
+        hi = max(hi, v)
+    return lo, hi
+
+
+def _nonzero_percentiles(stack: np.ndarray, low: float, high: float):
+    values = stack[stack != 0]
+    if values.size == 0:
+        return None
+    lo, hi = np.percentile(values, [low, high])
+    return float(lo), float(hi)
+
+
+def value_range(left_stack: np.ndarray, right_stack: np.ndarray, config: VSHConfig | None = None) -> tuple[float, float]:
+    """The range [S−, S+) of the random values for a pair of stacks (see the module docstring)."""
+    config = config or VSHConfig()
+    if config.fixed_range:
+        return float(config.fixed_range[0]), float(config.fixed_range[1])
+    if config.range_rule == "percentile":
+        ranges = [r for r in (_nonzero_percentiles(s, config.percentile_low, config.percentile_high)
+                              for s in (left_stack, right_stack)) if r is not None]
+        if ranges:
+            return min(r[0] for r in ranges), max(r[1] for r in ranges)
+    return (float(min(np.min(left_stack), np.min(right_stack))),
+            float(max(np.max(left_stack), np.max(right_stack))))
+
+
+# ---------------------------------------------------------------------------------------------- kernel
+@kernel
+def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
+    """Blend the patterns into ``left``/``right`` (C, H, W) float32 in place. ``values`` (n, C, 1 or P²) float64."""
+    channels, height, width = left.shape
+    per_pixel = values.shape[2] > 1
+    side = 2 * half + 1
+    beta = 1.0 - alpha
+    for i in range(xs.shape[0]):
+        x = np.int64(xs[i])
+        y = np.int64(ys[i])
+        dval = np.float64(ds[i])
+        d = np.int64(np.rint(dval))
+        d0 = np.int64(np.floor(dval))
+        d1 = np.int64(np.ceil(dval))
+        f = dval - d0
+        occ = occluded[i]
+        for j in range(channels):
+            for dy in range(-half, half + 1):
+                ly = y + dy
+                if ly < 0 or ly > height - 1:
+                    continue
+                for dx in range(-half, half + 1):
+                    lx = x + dx
+                    if lx < 0 or lx > width - 1:
+                        continue
+                    r = values[i, j, (dy + half) * side + (dx + half) if per_pixel else 0]
+                    c0 = x - d0 + dx
+                    c1 = x - d1 + dx
+                    cr = x - d + dx
+                    main = c0 if splatting else cr  # fix: bounds-check the column actually used
+                    if main < 0 or main > width - 1:
+                        # known left-side occlusion: the match is outside the right image
+                        left[j, ly, lx] = r * alpha + left[j, ly, lx] * beta
+                    elif not occ:
+                        left[j, ly, lx] = r * alpha + left[j, ly, lx] * beta
+                        if splatting:
+                            old = np.float64(right[j, ly, c0])
+                            right[j, ly, c0] = (r * alpha + old * beta) * (1.0 - f) + old * f
+                            if c1 >= 0 and c1 <= width - 1:
+                                old = np.float64(right[j, ly, c1])
+                                right[j, ly, c1] = (r * alpha + old * beta) * f + old * (1.0 - f)
+                        else:
+                            right[j, ly, cr] = r * alpha + right[j, ly, cr] * beta
+                    else:
+                        # occluded: right unchanged, left takes the right-view content at the match
+                        if splatting:
+                            r0 = np.float64(right[j, ly, c0])
+                            # fix: the official code reads column c1 unchecked (can be −1)
+                            r1 = np.float64(right[j, ly, c1]) if c1 >= 0 and c1 <= width - 1 else r0
+                            match = r0 * (1.0 - f) + r1 * f
+                        else:
+                            match = np.float64(right[j, ly, cr])
+                        left[j, ly, lx] = match * alpha + left[j, ly, lx] * beta
+
+
+# ---------------------------------------------------------------------------------------------- API
+def _as_chw(stack: np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(stack)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3:
+        raise VSHError(f"{name} must be a (C, H, W) or (H, W) stack, got shape {arr.shape}")
+    return arr
+
+
+def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHConfig | None = None,
+        rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Virtual Stack Hallucination on a pair of stacks.
+
+    Args:
+        left_stack, right_stack: (C, H, W) (or (H, W)) stacks of the same shape; any float dtype.
+        hints: (H, W) left-view disparity (0 = no hint; NaN/inf ignored) or a :class:`HintMap`.
+        config: :class:`VSHConfig` (default: the paper's 3×3 uniform patches, α = 0.5, splatting, occlusions).
+        rng: the generator of the random values (default ``numpy.random.default_rng(0)``: deterministic).
+
+    Returns:
+        New float32 ``(left, right)`` stacks of the input shape (the inputs are not modified).
+    """
+    config = config or VSHConfig()
+    rng = np.random.default_rng(0) if rng is None else rng
+    disparity = hints.disparity if isinstance(hints, HintMap) else np.asarray(hints)
+    squeeze = np.ndim(left_stack) == 2
+    left_in = _as_chw(left_stack, "left_stack")
+    right_in = _as_chw(right_stack, "right_stack")
+    if left_in.shape != right_in.shape:
+        raise VSHError(f"left and right stacks differ in shape: {left_in.shape} vs {right_in.shape}")
+    channels, height, width = left_in.shape
+    if disparity.ndim != 2 or disparity.shape != (height, width):
+        raise VSHError(f"hints of shape {disparity.shape} do not match the stacks' (H, W) = {(height, width)}")
+
+    left = np.empty(left_in.shape, dtype=np.float32)
+    right = np.empty(right_in.shape, dtype=np.float32)
+    need_minmax = not config.fixed_range and config.range_rule == "minmax"
+    if need_minmax and left_in.dtype == np.float32 and left_in.flags.c_contiguous \
+            and right_in.dtype == np.float32 and right_in.flags.c_contiguous:
+        # one fused pass: copy and min/max (memory-bound)
+        lo_l, hi_l = _copy_minmax(left_in.reshape(-1), left.reshape(-1))
+        lo_r, hi_r = _copy_minmax(right_in.reshape(-1), right.reshape(-1))
+        s_lo, s_hi = float(min(lo_l, lo_r)), float(max(hi_l, hi_r))
+    else:
+        np.copyto(left, left_in, casting="unsafe")
+        np.copyto(right, right_in, casting="unsafe")
+        s_lo, s_hi = value_range(left, right, config)
+
+    xs, ys, ds = hint_points(disparity)
+    n_pts = xs.shape[0]
+    if n_pts:
+        if config.mask_occlusions:
+            occluded = ~visible_hints(xs, ys, ds, height, width)
+        else:
+            occluded = np.zeros(n_pts, dtype=np.bool_)
+        area = config.patch_size * config.patch_size
+        shape = (n_pts, channels, 1 if config.uniform_patch else area)
+        values = rng.random(shape) * (s_hi - s_lo) + s_lo
+        _vsh_scan(left, right, xs, ys, ds, occluded, values, float(config.alpha), bool(config.splatting),
+                  (config.patch_size - 1) // 2)
+    if squeeze:
+        return left[0], right[0]
+    return left, right
