@@ -1,0 +1,575 @@
+"""DSEC stereo-event sequences (bulk "train/<seq>" layout): events, rectification, GT disparity, LiDAR hints.
+
+Layout (``shared/spec/dataset_formats_spec.md`` §1)::
+
+    <seq>/events/{left,right}/events.h5          events/{x u2, y u2, t u4 µs, p u1}, ms_to_idx, t_offset (Blosc)
+    <seq>/events/{left,right}/rectify_map.h5     rectify_map (480, 640, 2) f4, forward map ("rectify_maps.h5" too)
+    <seq>/disparity/event/NNNNNN.png             uint16, disparity = value / 256, 0 = invalid (even indices)
+    <seq>/disparity/timestamps.txt               one µs time per PNG, on the t + t_offset clock
+    <seq>/disparity/raw/NNNNNN.png, raw_mae.txt  eventvppstereo's LiDAR hints (same encoding), MAE per frame
+    <seq>/calibration/cam_to_cam.yaml            intrinsics, extrinsics, disparity_to_depth.cams_03 (Q)
+    <seq>/calibration/cam_to_lidar.yaml          T_lidar_camRect1
+    (optional) raw LiDAR ROS 1 bag               /velodyne_points PointCloud2 (third-party-documented layout)
+
+The left event camera is ``cam0`` (→ ``camRect0``), the right one is ``cam3`` (→ ``camRect3``). Every time this
+module returns is int64 ns on the dataset clock (µs of the files × 1000).
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..calibration import StereoCalibration
+from ..events import Events
+from .errors import DatasetFormatError, first_existing, h5_dataset, open_h5, read_slice, require_file
+from .eventfile import DSEC_EVENTS_LAYOUT, NS_PER_US, MsIndexedEvents
+from .records import DisparityFrame, HintMap, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
+from .rectify import rectified_coordinates, rectify_events
+
+WIDTH, HEIGHT = 640, 480  # every real DSEC event camera; the reader takes the size from cam_to_cam.yaml
+SIDES = ("left", "right")
+CAMERA_OF_SIDE = {"left": "cam0", "right": "cam3"}
+RECT_OF_SIDE = {"left": "camRect0", "right": "camRect3"}
+RECTIFY_MAP_FILE_NAMES = ("rectify_map.h5", "rectify_maps.h5")  # scripts vs. the data-format web page
+DISPARITY_PNG_SCALE = 256.0
+VELODYNE_TOPIC = "/velodyne_points"
+SECONDS_PER_DAY = 86_400
+# VLP-16 beam elevations: -15° … +15° in 2° steps (ring 0 = lowest), used to label points recovered from hints.
+VLP16_ELEVATIONS_DEG = np.arange(-15.0, 15.1, 2.0)
+
+# Paper / eventvppstereo evaluation settings for DSEC (official_code_spec §1, §6.2).
+DEFAULT_NUM_EVENTS = 500_000
+DEFAULT_RAW_MAE_THRESHOLD = 0.5
+
+
+def _check_side(side: str) -> str:
+    if side not in SIDES:
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    return side
+
+
+# ---------------------------------------------------------------------------------------------- files
+def read_yaml(path: Path, what: str) -> dict:
+    """A YAML mapping from ``path``; a missing file or a syntax error is a :class:`DatasetFormatError`."""
+    import yaml
+
+    require_file(path, what)
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise DatasetFormatError(path, None, f"not valid YAML ({exc})") from None
+    if not isinstance(doc, dict):
+        raise DatasetFormatError(path, None, "expected a YAML mapping at the top level")
+    return doc
+
+
+def yaml_value(doc: dict, dotted_key: str, path: Path):
+    """``doc["a"]["b"]…`` for ``"a.b…"``, or a :class:`DatasetFormatError` naming the first missing key."""
+    node = doc
+    walked = []
+    for part in dotted_key.split("."):
+        walked.append(part)
+        if not isinstance(node, dict) or part not in node:
+            raise DatasetFormatError(path, ".".join(walked), "missing key")
+        node = node[part]
+    return node
+
+
+def yaml_matrix(doc: dict, dotted_key: str, path: Path, shape: tuple[int, ...]) -> np.ndarray:
+    """A numeric matrix of exactly ``shape`` from a YAML (nested) list."""
+    value = yaml_value(doc, dotted_key, path)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetFormatError(path, dotted_key, f"expected numbers of shape {shape}, got {value!r}") from None
+    if arr.shape != shape:
+        raise DatasetFormatError(path, dotted_key, f"expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise DatasetFormatError(path, dotted_key, "contains non-finite values")
+    return arr
+
+
+def read_timestamps_us(path: Path, what: str = "GT timestamps") -> np.ndarray:
+    """One integer µs time per line (blank lines ignored), strictly increasing; int64."""
+    require_file(path, what)
+    values = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        s = line.strip()
+        if not s:
+            continue
+        try:
+            values.append(int(s))
+        except ValueError:
+            try:
+                f = float(s)
+            except ValueError:
+                raise DatasetFormatError(path, f"line {lineno}", f"not an integer timestamp: {s!r}") from None
+            if not f.is_integer():
+                raise DatasetFormatError(path, f"line {lineno}", f"not an integer timestamp: {s!r}")
+            values.append(int(f))
+    ts = np.asarray(values, dtype=np.int64)
+    if ts.size > 1 and bool(np.any(ts[1:] <= ts[:-1])):
+        i = int(np.flatnonzero(ts[1:] <= ts[:-1])[0])
+        raise DatasetFormatError(path, f"line {i + 2}", "timestamps must be strictly increasing")
+    return ts
+
+
+def read_float_lines(path: Path, what: str) -> np.ndarray:
+    """One float per line (blank lines ignored); float64."""
+    require_file(path, what)
+    values = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        s = line.strip()
+        if not s:
+            continue
+        try:
+            values.append(float(s))
+        except ValueError:
+            raise DatasetFormatError(path, f"line {lineno}", f"not a number: {s!r}") from None
+    return np.asarray(values, dtype=np.float64)
+
+
+def read_test_split_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The test split's ``<seq>.csv``: ``#`` header, then ``timestamp_us, file_index`` rows → (µs int64, index)."""
+    require_file(path, "test-split evaluation timestamps")
+    ts, idx = [], []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = [p.strip() for p in s.split(",")]
+        if len(parts) != 2:
+            raise DatasetFormatError(path, f"line {lineno}", f"expected 'timestamp_us, file_index', got {s!r}")
+        try:
+            ts.append(int(parts[0]))
+            idx.append(int(parts[1]))
+        except ValueError:
+            raise DatasetFormatError(path, f"line {lineno}", f"non-integer field in {s!r}") from None
+    return np.asarray(ts, np.int64), np.asarray(idx, np.int64)
+
+
+def read_disparity_png(path: Path, width: int = WIDTH, height: int = HEIGHT,
+                       scale: float = DISPARITY_PNG_SCALE) -> np.ndarray:
+    """A DSEC-encoded disparity PNG → (H, W) float32 px (value / 256; 0 stays 0 = invalid)."""
+    import cv2
+
+    require_file(path, "disparity PNG")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetFormatError(path, None, "not a readable PNG image")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise DatasetFormatError(path, None, f"expected a single-channel 16-bit PNG, got {img.dtype} "
+                                 f"with shape {img.shape}")
+    if img.shape != (height, width):
+        raise DatasetFormatError(path, None, f"expected {width}x{height}, got {img.shape[1]}x{img.shape[0]}")
+    return (img.astype(np.float32) / np.float32(scale)).astype(np.float32)
+
+
+def _numbered_pngs(folder: Path) -> list[Path]:
+    pngs = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".png" and re.fullmatch(r"\d+", p.stem))
+    return pngs
+
+
+# ---------------------------------------------------------------------------------------------- calibration
+def _embed(R: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    return T
+
+
+def lidar_to_camrect0(cam_to_cam: dict, T_lidar_camRect1: np.ndarray, path: Path) -> np.ndarray:
+    """4x4 transform LiDAR → rectified left event camera (camRect0).
+
+    ``T_camRect0←lidar = R_rect0 · T_10⁻¹ · R_rect1ᵀ · T_lidar_camRect1⁻¹``: LiDAR → camRect1 → cam1 → cam0 →
+    camRect0 (``T_XY`` maps camY points into camX; ``R_rectX`` rotates camX into camRectX).
+    """
+    T_10 = yaml_matrix(cam_to_cam, "extrinsics.T_10", path, (4, 4))
+    R_rect0 = yaml_matrix(cam_to_cam, "extrinsics.R_rect0", path, (3, 3))
+    R_rect1 = yaml_matrix(cam_to_cam, "extrinsics.R_rect1", path, (3, 3))
+    return _embed(R_rect0) @ np.linalg.inv(T_10) @ _embed(R_rect1.T) @ np.linalg.inv(T_lidar_camRect1)
+
+
+def sensor_size(cam_to_cam: dict, path: Path) -> tuple[int, int]:
+    """(width, height) of the event cameras: ``intrinsics.cam0.resolution``, which cam3 must share."""
+    sizes = []
+    for cam in ("cam0", "cam3"):
+        res = yaml_matrix(cam_to_cam, f"intrinsics.{cam}.resolution", path, (2,))
+        if not np.all(res == np.round(res)) or np.any(res <= 0):
+            raise DatasetFormatError(path, f"intrinsics.{cam}.resolution", f"expected two positive integers, got {res}")
+        sizes.append((int(res[0]), int(res[1])))
+    if sizes[0] != sizes[1]:
+        raise DatasetFormatError(path, "intrinsics.cam3.resolution", f"{sizes[1]} differs from cam0's {sizes[0]}")
+    return sizes[0]
+
+
+def calibration_from_files(cam_to_cam_path: Path, cam_to_lidar_path: Path | None) -> StereoCalibration:
+    """The rectified event pair (Q = ``disparity_to_depth.cams_03``) and, when given, the LiDAR extrinsic."""
+    cam_to_cam = read_yaml(cam_to_cam_path, "calibration/cam_to_cam.yaml")
+    width, height = sensor_size(cam_to_cam, cam_to_cam_path)
+    Q = yaml_matrix(cam_to_cam, "disparity_to_depth.cams_03", cam_to_cam_path, (4, 4))
+    T = np.eye(4)
+    if cam_to_lidar_path is not None:
+        cam_to_lidar = read_yaml(cam_to_lidar_path, "calibration/cam_to_lidar.yaml")
+        T_l_c1 = yaml_matrix(cam_to_lidar, "T_lidar_camRect1", cam_to_lidar_path, (4, 4))
+        T = lidar_to_camrect0(cam_to_cam, T_l_c1, cam_to_cam_path)
+    from ..calibration import CalibrationError
+
+    try:
+        return StereoCalibration.from_Q(Q, width, height, T_cam_lidar=T)
+    except CalibrationError as exc:
+        raise DatasetFormatError(cam_to_cam_path, "disparity_to_depth.cams_03", str(exc)) from None
+
+
+# ---------------------------------------------------------------------------------------------- LiDAR bag
+_PF_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def decode_pointcloud2_fields(msg, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The named fields of a ``sensor_msgs/PointCloud2`` (any layout / point step / endianness) as 1-D arrays.
+
+    Only ``x``, ``y``, ``z`` are required; other absent fields are left out of the result.
+    """
+    fields = {f.name: f for f in msg.fields}
+    missing = [n for n in ("x", "y", "z") if n not in fields]
+    if missing:
+        raise ValueError(f"PointCloud2 has no field(s) {missing} (fields: {sorted(fields)})")
+    n = int(msg.width) * int(msg.height)
+    step = int(msg.point_step)
+    data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data.tobytes(), np.uint8)
+    if n and (step <= 0 or data.size < n * step):
+        raise ValueError(f"PointCloud2 data has {data.size} bytes, fewer than {n} points x {step}")
+    order = ">" if msg.is_bigendian else "<"
+    out = {}
+    for name in names:
+        f = fields.get(name)
+        if f is None:
+            continue
+        if f.datatype not in _PF_DTYPES:
+            raise ValueError(f"PointCloud2 field {name!r} has unknown datatype {f.datatype}")
+        dt = np.dtype(order + _PF_DTYPES[f.datatype])
+        if f.offset + dt.itemsize > step:
+            raise ValueError(f"PointCloud2 field {name!r} at offset {f.offset} does not fit in point_step {step}")
+        view = np.ndarray(shape=(n,), dtype=dt, buffer=data, offset=int(f.offset), strides=(step,))
+        out[name] = view.astype(dt.newbyteorder("="))
+    return out
+
+
+def read_velodyne_bag(bag_path: Path, topic: str = VELODYNE_TOPIC) -> Iterator[LidarScan]:
+    """Sweeps of the raw DSEC LiDAR ROS 1 bag, in the LiDAR frame, stamped on the DSEC event clock.
+
+    The layout (``/velodyne_points``, XYZIRT, UNIX-epoch header stamps) is documented only by third-party readers;
+    their alignment rule — stamp modulo one day = µs since UTC midnight, the event clock — is applied here.
+    """
+    from rosbags.rosbag1 import Reader, ReaderError
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    require_file(bag_path, "raw LiDAR ROS 1 bag")
+    try:
+        reader = Reader(bag_path)
+        reader.open()
+    except ReaderError as exc:
+        raise DatasetFormatError(bag_path, None, f"not a readable ROS 1 bag ({exc})") from None
+    try:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            raise DatasetFormatError(bag_path, topic, f"topic missing (topics: {sorted(reader.topics)})")
+        for c in conns:
+            if c.msgtype != "sensor_msgs/msg/PointCloud2":
+                raise DatasetFormatError(bag_path, topic, f"expected sensor_msgs/PointCloud2, got {c.msgtype}")
+        try:
+            for conn, _ts, raw in reader.messages(connections=conns):
+                msg = store.deserialize_ros1(raw, conn.msgtype)
+                try:
+                    f = decode_pointcloud2_fields(msg, ("x", "y", "z", "intensity", "ring", "time"))
+                except ValueError as exc:
+                    raise DatasetFormatError(bag_path, topic, str(exc)) from None
+                stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+                n = f["x"].size
+                xyz = np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float32)
+                ok = np.all(np.isfinite(xyz), axis=1)
+                yield LidarScan(
+                    t_ns=stamp_ns % (SECONDS_PER_DAY * 1_000_000_000),
+                    xyz=xyz[ok],
+                    intensity=f.get("intensity", np.zeros(n, np.float32)).astype(np.float32)[ok],
+                    ring=f.get("ring", np.zeros(n, np.uint16)).astype(np.uint16)[ok],
+                    time=f.get("time", np.zeros(n, np.float32)).astype(np.float32)[ok],
+                    source="velodyne bag",
+                )
+        except ReaderError as exc:
+            raise DatasetFormatError(bag_path, topic, f"cannot be read ({exc})") from None
+    finally:
+        reader.close()
+
+
+# ---------------------------------------------------------------------------------------------- sequence
+class DsecSequence:
+    """One DSEC sequence folder (``train/<seq>`` or ``test/<seq>``), validated when opened.
+
+    Args:
+        path: the sequence folder.
+        lidar_bag: the raw LiDAR ROS 1 bag of this sequence's drive; by default looked up as
+            ``<seq>/lidar_imu.bag``, ``<seq>/lidar/lidar_imu.bag`` and ``<root>/data/<drive>/lidar_imu.bag``.
+
+    Use as a context manager (or call :meth:`close`) to release the HDF5 files.
+    """
+
+    def __init__(self, path, *, lidar_bag=None):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise DatasetFormatError(self.path, None, "DSEC sequence folder does not exist")
+        self.name = self.path.name
+        cal_dir = self.path / "calibration"
+        self._cam_to_cam_path = cal_dir / "cam_to_cam.yaml"
+        self._cam_to_cam = read_yaml(self._cam_to_cam_path, "calibration/cam_to_cam.yaml")
+        lidar_yaml = cal_dir / "cam_to_lidar.yaml"
+        self._cam_to_lidar_path = lidar_yaml if lidar_yaml.is_file() else None
+        self.calibration = calibration_from_files(self._cam_to_cam_path, self._cam_to_lidar_path)
+        self.width, self.height = self.calibration.width, self.calibration.height
+        self._camera_models = {side: self._read_camera_model(side) for side in SIDES}
+
+        self._h5 = {}
+        self._events: dict[str, MsIndexedEvents] = {}
+        self._rectify_map_paths = {}
+        self._rectify_maps: dict[str, np.ndarray] = {}
+        try:
+            for side in SIDES:
+                self._open_events(side)
+        except BaseException:
+            self.close()
+            raise
+        self._read_disparity_index()
+        self.lidar_bag = Path(lidar_bag) if lidar_bag is not None else self._find_lidar_bag()
+        if self.lidar_bag is not None:
+            require_file(self.lidar_bag, "raw LiDAR ROS 1 bag")
+
+    # ------------------------------------------------------------------------------------------ opening
+    def _open_events(self, side: str) -> None:
+        folder = self.path / "events" / side
+        ev_path = folder / "events.h5"
+        h5 = open_h5(ev_path, f"events/{side}/events.h5")
+        self._h5[side] = h5
+        t_off = h5_dataset(h5, "t_offset", kinds="iu", ndim=0, optional=True)
+        # t_offset is optional in DSEC's own slicer (0 when absent); eventvppstereo requires it.
+        t_offset_us = int(read_slice(t_off, ())) if t_off is not None else 0
+        self._events[side] = MsIndexedEvents(h5, DSEC_EVENTS_LAYOUT, t_offset_us, self.width, self.height)
+        self._rectify_map_paths[side] = first_existing(
+            [folder / n for n in RECTIFY_MAP_FILE_NAMES], f"events/{side} rectify map")
+
+    def _read_camera_model(self, side: str) -> RawCameraModel:
+        doc, path = self._cam_to_cam, self._cam_to_cam_path
+        cam = CAMERA_OF_SIDE[side]
+        fx, fy, cx, cy = yaml_matrix(doc, f"intrinsics.{cam}.camera_matrix", path, (4,))
+        D = np.asarray(yaml_value(doc, f"intrinsics.{cam}.distortion_coeffs", path), np.float64).ravel()
+        model_name = yaml_value(doc, f"intrinsics.{cam}.distortion_model", path)
+        try:
+            model = ros_distortion_model(str(model_name))
+        except ValueError as exc:
+            raise DatasetFormatError(path, f"intrinsics.{cam}.distortion_model", str(exc)) from None
+        R = yaml_matrix(doc, f"extrinsics.R_rect{cam[-1]}", path, (3, 3))
+        cal = self.calibration
+        P = cal.P_left if side == "left" else cal.P_right
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
+        return RawCameraModel(self.width, self.height, K, plumb_bob_coefficients(D) if model == "plumb_bob" else D, model,
+                              R, P.copy())
+
+    def _read_disparity_index(self) -> None:
+        disp = self.path / "disparity"
+        ts_path = disp / "timestamps.txt"
+        self._gt_pngs: list[Path] = []
+        self._raw_pngs: list[Path] | None = None
+        self.raw_mae: np.ndarray | None = None
+        """Per-frame LiDAR-vs-GT error from ``disparity/raw_mae.txt`` (unit undocumented), or None."""
+        if ts_path.is_file():
+            self._timestamps_us = read_timestamps_us(ts_path)
+            gt_dir = disp / "event"
+            if not gt_dir.is_dir():
+                raise DatasetFormatError(gt_dir, None, "missing GT disparity folder disparity/event")
+            self._gt_pngs = _numbered_pngs(gt_dir)
+            if len(self._gt_pngs) != self._timestamps_us.size:
+                raise DatasetFormatError(ts_path, None, f"{self._timestamps_us.size} timestamps but "
+                                         f"{len(self._gt_pngs)} PNGs in {gt_dir}")
+            raw_dir = disp / "raw"
+            if raw_dir.is_dir():
+                self._raw_pngs = _numbered_pngs(raw_dir)
+                if len(self._raw_pngs) != self._timestamps_us.size:
+                    raise DatasetFormatError(raw_dir, None, f"{len(self._raw_pngs)} hint PNGs but "
+                                             f"{self._timestamps_us.size} timestamps in {ts_path}")
+                mae_path = disp / "raw_mae.txt"
+                if mae_path.is_file():
+                    self.raw_mae = read_float_lines(mae_path, "disparity/raw_mae.txt")
+                    if self.raw_mae.size != self._timestamps_us.size:
+                        raise DatasetFormatError(mae_path, None, f"{self.raw_mae.size} values but "
+                                                 f"{self._timestamps_us.size} timestamps in {ts_path}")
+        else:
+            csv = self.path / f"{self.name}.csv"
+            if csv.is_file():  # test split: evaluation times only, no GT
+                self._timestamps_us, _ = read_test_split_csv(csv)
+            else:
+                self._timestamps_us = np.empty(0, np.int64)
+
+    def _find_lidar_bag(self) -> Path | None:
+        drive = re.sub(r"_[a-z]$", "", self.name)
+        for cand in (self.path / "lidar_imu.bag", self.path / "lidar" / "lidar_imu.bag",
+                     self.path.parent.parent / "data" / drive / "lidar_imu.bag",
+                     self.path.parent / "data" / drive / "lidar_imu.bag"):
+            if cand.is_file():
+                return cand
+        return None
+
+    def close(self) -> None:
+        for h5 in self._h5.values():
+            try:
+                h5.close()
+            except Exception:  # already closed or never fully opened
+                pass
+        self._h5.clear()
+
+    def __enter__(self) -> "DsecSequence":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"DsecSequence({self.path}, frames={self.num_frames})"
+
+    # ------------------------------------------------------------------------------------------ events
+    def event_stream(self, side: str) -> MsIndexedEvents:
+        """The millisecond-indexed event stream of one camera (raw, distorted coordinates)."""
+        return self._events[_check_side(side)]
+
+    def events_in_window(self, side: str, t_start_ns: int, t_end_ns: int) -> Events:
+        """SBT: raw events with ``t_start_ns <= t < t_end_ns`` (same events as DSEC's ``EventSlicer``)."""
+        return self.event_stream(side).time_window(t_start_ns, t_end_ns)
+
+    def events_before(self, side: str, t_end_ns: int, count: int = DEFAULT_NUM_EVENTS) -> Events:
+        """SBN: the ``count`` raw events strictly before ``t_end_ns`` (eventvppstereo's slice)."""
+        return self.event_stream(side).last_before(t_end_ns, count)
+
+    def rectify_map(self, side: str) -> np.ndarray:
+        """The (H, W, 2) float32 forward map raw (y, x) → rectified (x, y) of one camera (cached)."""
+        side = _check_side(side)
+        if side not in self._rectify_maps:
+            path = self._rectify_map_paths[side]
+            with open_h5(path, f"events/{side} rectify map") as h5:
+                ds = h5_dataset(h5, "rectify_map", kinds="f", ndim=3)
+                if ds.shape != (self.height, self.width, 2):
+                    raise DatasetFormatError(path, "rectify_map", f"expected shape ({self.height}, {self.width}, 2), "
+                                             f"got {ds.shape}")
+                self._rectify_maps[side] = read_slice(ds, ()).astype(np.float32)
+        return self._rectify_maps[side]
+
+    def rectify(self, side: str, events: Events) -> Events:
+        """Events in rectified integer coordinates (truncated; those leaving the image dropped)."""
+        return rectify_events(events, self.rectify_map(side), self.width, self.height)
+
+    def rectified_coordinates(self, side: str, events: Events) -> tuple[np.ndarray, np.ndarray]:
+        """Float rectified (x, y) per event, for consumers that splat bilinearly (DSEC's voxel grid)."""
+        return rectified_coordinates(events, self.rectify_map(side))
+
+    def camera_model(self, side: str) -> RawCameraModel:
+        """K, D, R, P of one raw event camera (what its ROS ``CameraInfo`` carries)."""
+        return self._camera_models[_check_side(side)]
+
+    # ------------------------------------------------------------------------------------------ frames
+    @property
+    def num_frames(self) -> int:
+        return int(self._timestamps_us.size)
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return bool(self._gt_pngs)
+
+    @property
+    def has_hints(self) -> bool:
+        return self._raw_pngs is not None
+
+    @property
+    def timestamps_ns(self) -> np.ndarray:
+        """GT (or test-split evaluation) times ``t_d``, int64 ns, increasing."""
+        return self._timestamps_us * np.int64(NS_PER_US)
+
+    def disparity(self, index: int) -> DisparityFrame:
+        """GT disparity of frame ``index`` (0-based position in ``timestamps.txt``)."""
+        if not self.has_ground_truth:
+            raise DatasetFormatError(self.path / "disparity", None, "this sequence has no ground-truth disparity")
+        self._check_index(index)
+        return DisparityFrame(index, int(self.timestamps_ns[index]),
+                              read_disparity_png(self._gt_pngs[index], self.width, self.height))
+
+    def hints(self, index: int) -> HintMap | None:
+        """eventvppstereo's LiDAR hint map of frame ``index`` (``disparity/raw``, matched by sorted order; its
+        content is the de-skewed LiDAR at ``t_d``, so ``t_z = t_d``), or None when the folder is absent."""
+        if self._raw_pngs is None:
+            return None
+        self._check_index(index)
+        t = int(self.timestamps_ns[index])
+        return HintMap(t, read_disparity_png(self._raw_pngs[index], self.width, self.height), "disparity/raw")
+
+    def _check_index(self, index: int) -> None:
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"frame index {index} outside 0..{self.num_frames - 1}")
+
+    def frame_indices(self, *, num_events: int = DEFAULT_NUM_EVENTS,
+                      raw_mae_threshold: float | None = DEFAULT_RAW_MAE_THRESHOLD) -> np.ndarray:
+        """Frames of the evaluation protocol: ``t_d`` inside both cameras' valid event range and (when the
+        MAE file exists and a threshold is given) ``raw_mae <= raw_mae_threshold``.
+
+        The valid range of a camera is [time of event ``num_events``, time of its last event] (a full SBN window
+        exists), as eventvppstereo's ``sequence.py``; the common range is the intersection over both cameras.
+        """
+        ts = self.timestamps_ns
+        keep = np.ones(ts.size, bool)
+        for side in SIDES:
+            stream = self.event_stream(side)
+            if stream.n <= num_events:
+                return np.empty(0, np.int64)
+            t_min = stream.time_of_index(num_events)
+            t_max = stream.time_of_index(stream.n - 1)
+            keep &= (ts >= t_min) & (ts <= t_max)
+        if raw_mae_threshold is not None and self.raw_mae is not None:
+            keep &= self.raw_mae <= raw_mae_threshold
+        return np.flatnonzero(keep).astype(np.int64)
+
+    # ------------------------------------------------------------------------------------------ LiDAR
+    def lidar_scans(self) -> Iterator[LidarScan]:
+        """Raw sweeps from the Velodyne ROS 1 bag (LiDAR frame; ``calibration.T_cam_lidar`` maps to camRect0)."""
+        if self.lidar_bag is None:
+            raise DatasetFormatError(self.path, None, "no raw LiDAR bag found for this sequence")
+        return read_velodyne_bag(self.lidar_bag)
+
+    def hint_scan(self, index: int) -> LidarScan | None:
+        """The hint map of frame ``index`` turned back into a LiDAR-frame point cloud (for converters).
+
+        Each hint pixel (u, v, d) becomes the camRect0 point at depth ``z = f·b/d`` through pixel (u, v), moved
+        into the LiDAR frame with the inverse extrinsic. ``ring`` is the nearest VLP-16 beam by elevation,
+        ``intensity`` and ``time`` are 0 (the hints carry neither).
+        """
+        hint = self.hints(index)
+        if hint is None:
+            return None
+        xyz_cam = disparity_to_camera_points(hint.disparity, self.calibration)
+        T_lidar_cam = np.linalg.inv(self.calibration.T_cam_lidar)
+        xyz = (xyz_cam.astype(np.float64) @ T_lidar_cam[:3, :3].T + T_lidar_cam[:3, 3]).astype(np.float32)
+        elev = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+        ring = np.abs(elev[:, None] - VLP16_ELEVATIONS_DEG[None, :]).argmin(axis=1).astype(np.uint16)
+        n = xyz.shape[0]
+        return LidarScan(hint.t_ns, xyz, np.zeros(n, np.float32), ring, np.zeros(n, np.float32), "disparity/raw")
+
+
+def disparity_to_camera_points(disparity: np.ndarray, calibration: StereoCalibration) -> np.ndarray:
+    """(N, 3) float32 rectified-left-camera points of the valid pixels of a disparity map (row-major order).
+
+    The inverse of projecting with ``P_left`` and ``d = f·b/z``.
+    """
+    v, u = np.nonzero(disparity > 0)
+    z = calibration.disparity_to_depth(disparity[v, u]).astype(np.float64)
+    f, cx, cy = calibration.focal, calibration.cx, calibration.cy
+    fy = float(calibration.P_left[1, 1])
+    x = (u - cx) * z / f
+    y = (v - cy) * z / fy
+    return np.stack([x, y, z], axis=1).astype(np.float32)
