@@ -1,0 +1,364 @@
+"""Read and write SE-CFF / eventvppstereo checkpoints without executing pickled code.
+
+The published files are ``torch.save`` dicts ``{epoch, args (argparse.Namespace), cfg (yacs CfgNode), model
+(state_dict), optimizer, scheduler}`` (spec B6). Plain ``torch.load``/``pickle`` would run whatever callables the
+file names; here the file is read with ``torch.load(weights_only=True)`` — PyTorch's restricted unpickler, which
+only builds tensors, containers and explicitly allow-listed globals — and the config classes are mapped onto
+inert stand-ins for the duration of the call (a ``safe_globals`` context, nothing is registered globally):
+
+* ``yacs.config.CfgNode``, ``easydict.EasyDict`` → a plain ``OrderedDict`` (their items and flags only);
+* ``argparse.Namespace`` → :class:`PickledNamespace` (attributes only);
+* numpy scalars and dtypes (numpy's own reconstructors; they only decode bytes).
+
+neither yacs nor easydict needs to be installed. Any other global (``os.system``, ``builtins.eval``, a custom
+class …) makes the load fail with :class:`CheckpointError` naming it; its code is never run.
+
+:func:`load_checkpoint` returns a :class:`Checkpoint` (state dict, epoch, plain-dict config, representation found
+in it); :func:`check_state_dict` / :func:`load_into` compare it with a model and report missing, unexpected and
+mis-shaped keys. :func:`save_checkpoint` writes the same dict layout (``cfg`` as a plain nested dict in the
+eventvppstereo layout plus a ``levstereo`` entry), readable by :func:`load_checkpoint`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import pickle
+import zipfile
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT_VERSION = 1
+
+# stack_method class names of eventvppstereo / SE-CFF configs → our representation names.
+STACK_METHODS = {
+    "HistogramEventStacking": "histogram",
+    "MixedDensityEventStacking": "mdes",
+    "VoxelGridEventStacking": "voxelgrid",
+    "ToreEventStacking": "tore",
+    "TimeSurfaceEventStacking": "timesurface",
+    "ERGO12EventStacking": "ergo12",
+    "TencodeEventStacking": "tencode",
+}
+REPRESENTATION_TO_STACK_METHOD = {v: k for k, v in STACK_METHODS.items()}
+REPRESENTATION_TO_STACK_METHOD["concentration"] = "MixedDensityEventStacking"
+
+CONCENTRATION_PREFIX = "concentration_net."
+STEM_KEY = "stereo_matching_net.feature_extractor.resnet_feature_network.conv1.0.weight"
+CONCENTRATION_STEM_KEY = "concentration_net.conv1.block.0.weight"
+LIDAR_PREFIX = "stereo_matching_net.feature_disp_pre."
+LIDAR_SPARSE_CONV_PREFIX = LIDAR_PREFIX + "sparse_convs."
+
+
+class CheckpointError(ValueError):
+    """The file is not a usable checkpoint, or its weights do not fit the model (the message says why)."""
+
+
+class PickledNamespace:
+    """Inert stand-in for a pickled ``argparse.Namespace``: only its attributes are restored."""
+
+    def __repr__(self) -> str:
+        return f"PickledNamespace({', '.join(f'{k}={v!r}' for k, v in vars(self).items())})"
+
+
+class _PickledMapping:
+    """Stand-in for pickled dict subclasses (yacs ``CfgNode``, ``EasyDict``): construction yields a plain
+    ``OrderedDict``, which the restricted unpickler may fill (SETITEMS) and whose ``__dict__`` absorbs the
+    class's private flags (BUILD). No method of the original class is ever called."""
+
+    def __new__(cls, *args, **kwargs):  # noqa: D102 - returns a different type on purpose
+        return OrderedDict()
+
+
+def _safe_globals() -> list:
+    scalar = np._core.multiarray.scalar  # type: ignore[attr-defined]
+    return [
+        (_PickledMapping, "yacs.config.CfgNode"),
+        (_PickledMapping, "easydict.EasyDict"),
+        (PickledNamespace, "argparse.Namespace"),
+        (scalar, "numpy.core.multiarray.scalar"),
+        (scalar, "numpy._core.multiarray.scalar"),
+        (np.dtype, "numpy.dtype"),
+    ]
+
+
+def _plain(obj: Any) -> Any:
+    """Recursively turn mappings / namespaces / sequences from the pickle into plain Python containers."""
+    if isinstance(obj, Mapping):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, PickledNamespace):
+        return {k: _plain(v) for k, v in vars(obj).items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(v) for v in obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _get(mapping: Any, *path: str) -> Any:
+    for key in path:
+        if not isinstance(mapping, Mapping) or key not in mapping:
+            return None
+        mapping = mapping[key]
+    return mapping
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """What a checkpoint file holds.
+
+    Attributes:
+        path: the file read.
+        state_dict: the model weights (``module.`` prefixes removed), CPU tensors, in file order.
+        epoch: training epoch stored in the file, if any.
+        representation: the event representation the weights were trained on (from the stored config, or
+            from the stem's input channels when unambiguous), else ``None``.
+        config: the stored ``cfg`` as plain nested dicts (``None`` if absent).
+        args: the stored command-line ``args`` as a plain dict (``None`` if absent).
+        levstereo: our own metadata (fusion, max disparity …) when the file was written by :func:`save_checkpoint`.
+        extras: names of the other top-level entries (optimizer, scheduler …), not loaded into the model.
+    """
+
+    path: str
+    state_dict: "OrderedDict[str, torch.Tensor]"
+    epoch: int | None = None
+    representation: str | None = None
+    config: dict | None = None
+    args: dict | None = None
+    levstereo: dict | None = None
+    extras: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def uses_concentration(self) -> bool:
+        return any(k.startswith(CONCENTRATION_PREFIX) for k in self.state_dict)
+
+    @property
+    def in_channels(self) -> int | None:
+        """Channels of the input stacks: the concentration net's input, else the ResNet stem's."""
+        key = CONCENTRATION_STEM_KEY if self.uses_concentration else STEM_KEY
+        weight = self.state_dict.get(key)
+        return None if weight is None or weight.dim() != 4 else int(weight.shape[1])
+
+    @property
+    def lidar_input(self) -> bool:
+        """Whether the weights include the Concat LiDAR branch (``feature_disp_pre``)."""
+        return any(k.startswith(LIDAR_PREFIX) for k in self.state_dict)
+
+    @property
+    def has_registered_sparse_convs(self) -> bool:
+        """False for upstream Concat checkpoints, whose sparse convs were never registered (spec B3)."""
+        return any(k.startswith(LIDAR_SPARSE_CONV_PREFIX) for k in self.state_dict)
+
+    @property
+    def max_disparity(self) -> int | None:
+        value = _get(self.levstereo, "max_disparity")
+        if value is None:
+            value = _get(self.config, "MODEL", "PARAMS", "disparity_estimator", "PARAMS", "max_disp")
+        return None if value is None else int(value)
+
+
+def _unpickler_reason(exc: Exception) -> str:
+    """The specific part of torch's weights-only error (drops its generic advice to disable the protection)."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    specific = [ln for ln in lines if not ln.startswith(("Weights only load failed", "Check the documentation"))]
+    return " ".join(specific) or type(exc).__name__
+
+
+def _read(path: Path, map_location) -> Any:
+    try:
+        with torch.serialization.safe_globals(_safe_globals()):
+            return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        names = ""
+        if zipfile.is_zipfile(path):
+            try:  # lists GLOBAL opcodes by scanning the pickle; nothing is executed
+                unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(str(path))
+                allowed = {name for _, name in _safe_globals()}
+                unsafe = [u for u in unsafe if u not in allowed]
+                if unsafe:
+                    names = f" It references code that weights-only loading refuses to run: {', '.join(unsafe)}."
+            except Exception:  # noqa: BLE001 - the scan is only for the message
+                pass
+        raise CheckpointError(f"{path}: refusing to unpickle this checkpoint.{names} ({_unpickler_reason(exc)})") from None
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError, TypeError, AttributeError,
+            zipfile.BadZipFile, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from None
+
+
+def _extract_state_dict(obj: Any, path: Path) -> tuple["OrderedDict[str, torch.Tensor]", Any]:
+    container = obj
+    if isinstance(obj, Mapping):
+        for key in ("model", "state_dict", "model_state_dict"):
+            if key in obj and isinstance(obj[key], Mapping):
+                container = obj[key]
+                break
+    if not isinstance(container, Mapping) or not container:
+        raise CheckpointError(f"{path}: no model state dict found (expected a dict with a 'model' entry)")
+    state = OrderedDict()
+    for key, value in container.items():
+        if not isinstance(key, str) or not isinstance(value, torch.Tensor):
+            raise CheckpointError(
+                f"{path}: the model state dict is malformed (entry {key!r} is a {type(value).__name__}, not a tensor)"
+            )
+        state[key[len("module."):] if key.startswith("module.") else key] = value
+    return state, container
+
+
+def _representation(config: dict | None, levstereo: dict | None, ckpt_channels: int | None,
+                    concentration: bool) -> str | None:
+    name = _get(levstereo, "representation")
+    if isinstance(name, str):
+        return name
+    for split in ("TEST", "TRAIN"):
+        method = _get(config, "DATASET", split, "PARAMS", "event_cfg", "PARAMS", "stack_method")
+        if isinstance(method, str) and method in STACK_METHODS:
+            if concentration and method == "MixedDensityEventStacking":
+                return "concentration"
+            return STACK_METHODS[method]
+    if concentration:
+        return "concentration"
+    return {2: "histogram", 3: "tencode"}.get(ckpt_channels)
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """Read a checkpoint file safely (weights-only unpickling with inert stand-ins for its config objects).
+
+    Accepts the SE-CFF / eventvppstereo layout ``{epoch, args, cfg, model, ...}``, files written by
+    :func:`save_checkpoint`, and bare state dicts. Raises :class:`CheckpointError` for a missing, corrupt or
+    foreign file, or one that references code (the message names the offending globals).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    obj = _read(path, map_location)
+    state, container = _extract_state_dict(obj, path)
+    top = obj if isinstance(obj, Mapping) and container is not obj else {}
+    config = _plain(top.get("cfg")) if top.get("cfg") is not None else None
+    args = _plain(top.get("args")) if top.get("args") is not None else None
+    levstereo = _plain(top.get("levstereo")) if isinstance(top.get("levstereo"), Mapping) else None
+    if config is not None and not isinstance(config, dict):
+        config = {"value": config}
+    if args is not None and not isinstance(args, dict):
+        args = {"value": args}
+    epoch = top.get("epoch")
+    epoch = int(epoch) if isinstance(epoch, (int, np.integer)) and not isinstance(epoch, bool) else None
+    ckpt = Checkpoint(path=str(path), state_dict=state, epoch=epoch, config=config, args=args, levstereo=levstereo,
+                      extras=tuple(k for k in top if k not in ("model", "cfg", "args", "epoch", "levstereo")))
+    return dataclasses.replace(ckpt, representation=_representation(
+        config, levstereo, ckpt.in_channels, ckpt.uses_concentration))
+
+
+@dataclass(frozen=True)
+class StateDictMismatch:
+    """Differences between a model's state dict and a checkpoint's (key lists sorted by model order)."""
+
+    missing: tuple[str, ...]
+    unexpected: tuple[str, ...]
+    mis_shaped: tuple[tuple[str, tuple[int, ...], tuple[int, ...]], ...]  # (key, model shape, checkpoint shape)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.unexpected or self.mis_shaped)
+
+    def describe(self, limit: int = 20) -> str:
+        def block(title: str, items: list[str]) -> list[str]:
+            if not items:
+                return []
+            shown = items[:limit] + ([f"… and {len(items) - limit} more"] if len(items) > limit else [])
+            return [f"{title} ({len(items)}):"] + [f"  {s}" for s in shown]
+
+        lines = block("missing in checkpoint", list(self.missing))
+        lines += block("unexpected in checkpoint", list(self.unexpected))
+        lines += block("shape mismatch (model vs checkpoint)",
+                       [f"{k}: {tuple(a)} vs {tuple(b)}" for k, a, b in self.mis_shaped])
+        return "\n".join(lines)
+
+
+def check_state_dict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor],
+                     ignore_missing_prefixes: tuple[str, ...] = ()) -> StateDictMismatch:
+    """Compare names and shapes of ``state_dict`` with ``model.state_dict()``."""
+    expected = model.state_dict()
+    missing = tuple(k for k in expected if k not in state_dict and not k.startswith(tuple(ignore_missing_prefixes)))
+    unexpected = tuple(k for k in state_dict if k not in expected)
+    mis_shaped = tuple((k, tuple(v.shape), tuple(state_dict[k].shape))
+                       for k, v in expected.items() if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape))
+    return StateDictMismatch(missing, unexpected, mis_shaped)
+
+
+def load_into(model: torch.nn.Module, checkpoint: Checkpoint | Mapping[str, torch.Tensor], *,
+              ignore_missing_prefixes: tuple[str, ...] = ()) -> None:
+    """Copy the checkpoint's weights into ``model`` after checking every name and shape.
+
+    Raises :class:`CheckpointError` listing all missing, unexpected and mis-shaped keys (nothing is loaded then).
+    ``ignore_missing_prefixes``: model keys allowed to stay at their initial values.
+    """
+    state = checkpoint.state_dict if isinstance(checkpoint, Checkpoint) else checkpoint
+    source = checkpoint.path if isinstance(checkpoint, Checkpoint) else "state dict"
+    mismatch = check_state_dict(model, state, ignore_missing_prefixes)
+    if not mismatch.ok:
+        raise CheckpointError(f"{source} does not fit {type(model).__name__}:\n{mismatch.describe()}")
+    model.load_state_dict(state, strict=not ignore_missing_prefixes)
+
+
+def official_config(representation: str | None, in_channels: int, concentration: bool, max_disparity: int,
+                    lidar_input: bool) -> dict:
+    """The ``cfg`` entry in eventvppstereo's layout (the fields their loader reads), as plain dicts."""
+    event_params = {"stack_method": REPRESENTATION_TO_STACK_METHOD.get(representation or "", None),
+                    "stack_size": in_channels}
+    model_params: dict[str, Any] = {
+        "backbone": "StereoMatchingNetwork",
+        "skip_concentration_net": not concentration,
+        "disparity_estimator": {"PARAMS": {"in_channels": 1 if concentration else in_channels,
+                                           "refine_channels": 1 if concentration else in_channels,
+                                           "max_disp": max_disparity, "lidarinput": lidar_input}},
+    }
+    if concentration:
+        model_params["concentration_net"] = {"PARAMS": {"in_channels": in_channels, "attention_method": "soft",
+                                                        "base_channels": 32}}
+    return {
+        "DATASET": {"TEST": {"PARAMS": {"event_cfg": {"NAME": "sbn", "PARAMS": event_params}}}},
+        "MODEL": {"NAME": "EventStereoMatchingNetwork", "PARAMS": model_params},
+    }
+
+
+def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *, epoch: int = 0,
+                    representation: str | None = None, levstereo: Mapping[str, Any] | None = None,
+                    optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None,
+                    args: Mapping[str, Any] | None = None) -> Path:
+    """Write ``model``'s weights in the SE-CFF / eventvppstereo layout.
+
+    The file is a ``torch.save`` dict ``{epoch, args, cfg, model, optimizer, scheduler, levstereo}``: ``model`` is
+    the state dict (no ``module.`` prefix), ``cfg`` the eventvppstereo config fields as plain nested dicts (the
+    official loader wants a yacs ``CfgNode``: wrap it with ``CfgNode(cfg)`` there), ``levstereo`` our own
+    metadata (representation, fusion, max disparity …). Only tensors and plain containers are pickled, so the
+    file loads with ``weights_only=True``. Written atomically (temporary file, then rename).
+    """
+    path = Path(path)
+    state = OrderedDict((k, v.detach().cpu()) for k, v in model.state_dict().items())
+    tmp = Checkpoint(path=str(path), state_dict=state)
+    meta = dict(levstereo or {})
+    meta.setdefault("format", FORMAT_VERSION)
+    if representation is not None:
+        meta["representation"] = representation
+    max_disp = int(meta.get("max_disparity", getattr(getattr(model, "stereo_matching_net", None), "max_disp", 192)))
+    meta["max_disparity"] = max_disp
+    payload = {
+        "epoch": int(epoch),
+        "args": dict(args) if args is not None else None,
+        "cfg": official_config(meta.get("representation"), tmp.in_channels or 0, tmp.uses_concentration,
+                               max_disp, tmp.lidar_input),
+        "model": state,
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "levstereo": meta,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    torch.save(payload, partial)
+    os.replace(partial, path)
+    return path
