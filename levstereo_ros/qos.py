@@ -1,0 +1,60 @@
+"""QoS profiles of the levstereo topics, in one place.
+
+- Streams (event packets, point clouds, hint maps, camera infos): *sensor data* — best effort, volatile, keep
+  last. A best-effort subscription matches both best-effort and reliable publishers, so the nodes work with
+  drivers and with ``replay_node`` alike. Event packets get a deeper queue than the ROS preset (depth 5) because
+  a 1 ms packet rate would otherwise drop packets whenever a callback is briefly delayed.
+- Results (disparity images, diagnostics, requests, ground truth): reliable, volatile, keep last.
+- ``/tf_static``: reliable, transient local, keep last 100 — what tf2's static broadcasters and listeners use,
+  so a late-joining node still receives the extrinsic.
+- ``/clock``: what rclpy's time source subscribes with (best effort, keep last 1 on Jazzy accepts reliable too).
+"""
+from __future__ import annotations
+
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data)
+
+EVENT_QUEUE_DEPTH = 200  # ~0.2 s of 1 ms packets
+
+
+def sensor_qos(depth: int = 5) -> QoSProfile:
+    """Sensor-data QoS (best effort, volatile, keep last ``depth``)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, int(depth)),
+                      reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+
+
+def event_qos(depth: int = EVENT_QUEUE_DEPTH) -> QoSProfile:
+    """Sensor-data QoS with a queue deep enough for 1 ms event packets."""
+    return sensor_qos(depth)
+
+
+def result_qos(depth: int = 10) -> QoSProfile:
+    """Reliable, volatile, keep last ``depth``: disparity images, diagnostics, requests, ground truth."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, int(depth)),
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def stream_publisher_qos(depth: int = EVENT_QUEUE_DEPTH) -> QoSProfile:
+    """What replay publishes streams with: reliable (matches best-effort and reliable subscribers), keep last."""
+    return result_qos(depth)
+
+
+def tf_static_qos() -> QoSProfile:
+    """tf2's static-transform QoS: reliable, transient local, keep last 100."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """Reliable + transient local (a late subscriber still gets the last ``depth`` messages)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, int(depth)),
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def clock_qos() -> QoSProfile:
+    """/clock as rosbag2 publishes it (reliable, keep last 1); rclpy's time source subscribes best effort."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+__all__ = ["sensor_qos", "event_qos", "result_qos", "stream_publisher_qos", "tf_static_qos", "latched_qos",
+           "clock_qos", "qos_profile_sensor_data", "EVENT_QUEUE_DEPTH"]

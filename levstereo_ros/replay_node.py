@@ -1,0 +1,248 @@
+"""replay_node: play a rosbag2 recording (mcap or sqlite3, read with rosbags) onto live topics.
+
+Messages are published as the recorded CDR bytes (no deserialisation), paced in real time or at ``rate``
+times real time, from ``start_offset_s`` to ``end_offset_s`` into the recording, optionally in a loop. ``/clock``
+(rosgraph_msgs/Clock) carries the recording time so that nodes started with ``use_sim_time:=true`` see the
+recorded time base; on a loop the clock jumps back to the start (downstream nodes reset on that jump).
+``/tf_static`` (and any topic in ``latched_topics``) is published transient-local, as tf2 expects. Topics are
+remapped with ``remap`` entries ``from:=to`` or ordinary ROS remapping arguments. At the end the node exits
+with status 0 unless it loops.
+"""
+from __future__ import annotations
+
+import importlib
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from rclpy.task import Future
+
+from levstereo_core.config import ConfigError, param
+from levstereo_ros import qos
+from levstereo_ros.conversions import ns_to_stamp
+from levstereo_ros.params import declare_and_read
+from levstereo_ros.runtime import run
+
+# Older recordings name the packet type event_array_msgs/EventArray; its fields and CDR are identical.
+TYPE_ALIASES = {"event_array_msgs/msg/EventArray": "event_camera_msgs/msg/EventPacket"}
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """What replay_node plays and how."""
+
+    bag: str = param("", "path of the rosbag2 folder (or bare .mcap / .db3 file) to play")
+    rate: float = param(1.0, "playback speed factor (1.0 = real time, 0.5 = half speed)")
+    start_offset_s: float = param(0.0, "start this many seconds after the first message of the recording")
+    end_offset_s: float = param(0.0, "stop this many seconds after the first message (<= 0: play to the end)")
+    loop: bool = param(False, "start over at the end (the clock jumps back; downstream nodes reset)")
+    topics: tuple[str, ...] = param((), "recorded topics to play (empty: all)")
+    remap: tuple[str, ...] = param((), "topic remappings 'from:=to' applied to recorded topic names")
+    publish_clock: bool = param(True, "publish the recording time on /clock (rosgraph_msgs/Clock)")
+    clock_rate_hz: float = param(200.0, "/clock publish rate in wall-clock Hz while playing")
+    latched_topics: tuple[str, ...] = param(("/tf_static",), "topics published reliable + transient local")
+    queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "publisher queue depth of every played topic")
+    wait_for_subscribers: tuple[str, ...] = param(
+        (), "wait until each of these (output) topics has a subscriber before playing")
+    wait_timeout_s: float = param(30.0, "give up waiting for wait_for_subscribers after this many seconds")
+    start_delay_s: float = param(0.0, "extra wall-clock pause after discovery, before the first message")
+    linger_s: float = param(0.5, "keep the publishers alive this long after the last message (reliable delivery)")
+
+
+def message_class(msgtype: str):
+    """``pkg/msg/Name`` → the rclpy message class (ImportError/AttributeError when the package is missing)."""
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def parse_remaps(entries) -> dict[str, str]:
+    out = {}
+    for entry in entries:
+        if ":=" not in entry:
+            raise ConfigError(f"remap entry {entry!r} is not of the form 'from:=to'")
+        src, dst = entry.split(":=", 1)
+        out[src.strip()] = dst.strip()
+    return out
+
+
+class ReplayNode(Node):
+    def __init__(self):
+        super().__init__("replay_node")
+        self.config: ReplayConfig = declare_and_read(self, "replay", ReplayConfig)
+        cfg = self.config
+        if not cfg.bag:
+            raise ConfigError("parameter replay.bag (the recording to play) is empty")
+        if not Path(cfg.bag).exists():
+            raise ConfigError(f"replay.bag {cfg.bag!r} does not exist")
+        if cfg.rate <= 0:
+            raise ConfigError(f"replay.rate must be positive, got {cfg.rate}")
+        if self.get_parameter("use_sim_time").value:
+            self.get_logger().warning("use_sim_time is ignored: replay_node is the clock source")
+        self.remaps = parse_remaps(cfg.remap)
+        self.done = Future()
+        self.exit_status = 0
+        self.published = 0
+        self.loops = 0
+        self._stop = threading.Event()
+        self._reader = self._open_reader(cfg.bag)
+        self._publishers: dict[str, tuple] = {}  # connection id -> (publisher, output topic)
+        self._make_publishers()
+        self._clock_pub = None
+        if cfg.publish_clock:
+            from rosgraph_msgs.msg import Clock
+
+            self._clock_msg = Clock
+            self._clock_pub = self.create_publisher(Clock, "/clock", qos.clock_qos())
+        self._thread = threading.Thread(target=self._play_safely, name="replay", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------------------------------- set-up
+    def _open_reader(self, path: str):
+        from rosbags.highlevel import AnyReader, AnyReaderError
+
+        from levstereo_core.msgdefs import typestore
+
+        try:
+            reader = AnyReader([Path(path)], default_typestore=typestore())
+            reader.open()
+        except (AnyReaderError, FileNotFoundError, ValueError) as exc:
+            raise ConfigError(f"cannot open recording {path!r}: {exc}") from exc
+        if not reader.is2:
+            reader.close()
+            raise ConfigError(f"{path!r} is a ROS 1 bag; replay_node plays rosbag2 recordings")
+        return reader
+
+    def _make_publishers(self) -> None:
+        wanted = set(self.config.topics)
+        for conn in self._reader.connections:
+            if wanted and conn.topic not in wanted:
+                continue
+            msgtype = TYPE_ALIASES.get(conn.msgtype, conn.msgtype)
+            try:
+                cls = message_class(msgtype)
+            except (ImportError, AttributeError, ValueError):
+                self.get_logger().warning(f"skipping {conn.topic}: message type {conn.msgtype} is not available")
+                continue
+            out = self.remaps.get(conn.topic, conn.topic)
+            key = (out, msgtype)
+            existing = next((p for p in self._publishers.values() if (p[1], p[2]) == key), None)
+            if existing is not None:  # several connections (e.g. split files) on one topic share a publisher
+                self._publishers[conn.id] = existing
+                continue
+            profile = (qos.tf_static_qos() if out == "/tf_static" else qos.latched_qos(10)) \
+                if (conn.topic in self.config.latched_topics or out in self.config.latched_topics) \
+                else qos.stream_publisher_qos(self.config.queue_depth)
+            self._publishers[conn.id] = (self.create_publisher(cls, out, profile), out, msgtype)
+        if not self._publishers:
+            raise ConfigError(f"nothing to play in {self.config.bag!r} (topics {sorted(wanted) or 'all'})")
+        topics = sorted({p[1] for p in self._publishers.values()})
+        self.get_logger().info(f"playing {self.config.bag} ({self._reader.message_count} messages, "
+                               f"{self._reader.duration / 1e9:.2f} s) on {', '.join(topics)}")
+
+    def _wait_for_subscribers(self) -> bool:
+        topics = list(self.config.wait_for_subscribers)
+        if not topics:
+            return True
+        by_topic = {}
+        for pub, out, _ in self._publishers.values():
+            by_topic.setdefault(out, pub)
+        missing = [t for t in topics if t not in by_topic]
+        if missing:
+            self.get_logger().warning(f"wait_for_subscribers: {', '.join(missing)} not played; not waiting for them")
+        deadline = time.monotonic() + self.config.wait_timeout_s
+        while not self._stop.is_set() and rclpy.ok(context=self.context):
+            waiting = [t for t in topics if t in by_topic and by_topic[t].get_subscription_count() == 0]
+            if not waiting:
+                return True
+            if time.monotonic() > deadline:
+                self.get_logger().warning(f"no subscriber on {', '.join(waiting)} after "
+                                          f"{self.config.wait_timeout_s:.0f} s; playing anyway")
+                return True
+            time.sleep(0.05)
+        return False
+
+    # ------------------------------------------------------------------------------------------- playback
+    def _play_safely(self) -> None:
+        try:
+            self._play()
+        except Exception as exc:  # the node must exit with a reason, never hang
+            self.get_logger().error(f"playback failed: {exc!r}")
+            self.exit_status = 1
+        finally:
+            if not self.done.done():
+                self.done.set_result(True)
+
+    def _publish_clock(self, t_ns: int) -> None:
+        if self._clock_pub is not None:
+            msg = self._clock_msg()
+            msg.clock = ns_to_stamp(t_ns)
+            self._clock_pub.publish(msg)
+
+    def _sleep_until(self, wall_due: float, bag_t0: int, wall_t0: float, last_clock: list) -> bool:
+        """Sleep until ``wall_due``, publishing /clock on the way; False if stopping."""
+        period = 1.0 / self.config.clock_rate_hz if self.config.clock_rate_hz > 0 else None
+        while True:
+            if self._stop.is_set() or not rclpy.ok(context=self.context):
+                return False
+            now = time.perf_counter()
+            if period is not None and now - last_clock[0] >= period:
+                self._publish_clock(bag_t0 + int((now - wall_t0) * self.config.rate * 1e9))
+                last_clock[0] = now
+            remaining = wall_due - now
+            if remaining <= 0:
+                return True
+            time.sleep(min(remaining, period or remaining, 0.05))
+
+    def _play(self) -> None:
+        cfg = self.config
+        reader = self._reader
+        if not self._wait_for_subscribers():
+            return
+        if cfg.start_delay_s > 0:
+            time.sleep(cfg.start_delay_s)
+        start = reader.start_time + int(cfg.start_offset_s * 1e9)
+        stop = reader.start_time + int(cfg.end_offset_s * 1e9) if cfg.end_offset_s > 0 else None
+        connections = [c for c in reader.connections if c.id in self._publishers]
+        while True:
+            wall_t0 = time.perf_counter()
+            last_clock = [-1e9]
+            self._publish_clock(start)
+            count = 0
+            for conn, t_ns, raw in reader.messages(connections=connections, start=start, stop=stop):
+                due = wall_t0 + (t_ns - start) / 1e9 / cfg.rate
+                if not self._sleep_until(due, start, wall_t0, last_clock):
+                    return
+                pub = self._publishers[conn.id][0]
+                pub.publish(bytes(raw))
+                count += 1
+            self.published += count
+            if not cfg.loop or count == 0:
+                break
+            self.loops += 1
+            self.get_logger().info(f"loop {self.loops} done ({count} messages); starting over")
+        self.get_logger().info(f"end of recording: {self.published} messages published")
+        deadline = time.perf_counter() + cfg.linger_s
+        last_clock = [-1e9]
+        end_t = stop if stop is not None else reader.end_time
+        while time.perf_counter() < deadline and not self._stop.is_set() and rclpy.ok(context=self.context):
+            self._publish_clock(end_t)
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        try:
+            self._reader.close()
+        except Exception:
+            pass
+
+
+def main(args=None) -> int:
+    return run(ReplayNode, args, num_threads=2)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
