@@ -88,7 +88,7 @@ class ReplayNode(Node):
         self.loops = 0
         self._stop = threading.Event()
         self._reader = self._open_reader(cfg.bag)
-        self._publishers: dict[str, tuple] = {}  # connection id -> (publisher, output topic)
+        self._outputs: dict[str, tuple] = {}  # connection id -> (publisher, output topic, msgtype, latched)
         self._make_publishers()
         self._clock_pub = None
         if cfg.publish_clock:
@@ -128,17 +128,17 @@ class ReplayNode(Node):
                 continue
             out = self.remaps.get(conn.topic, conn.topic)
             key = (out, msgtype)
-            existing = next((p for p in self._publishers.values() if (p[1], p[2]) == key), None)
+            existing = next((o for o in self._outputs.values() if (o[1], o[2]) == key), None)
             if existing is not None:  # several connections (e.g. split files) on one topic share a publisher
-                self._publishers[conn.id] = existing
+                self._outputs[conn.id] = existing
                 continue
-            profile = (qos.tf_static_qos() if out == "/tf_static" else qos.latched_qos(10)) \
-                if (conn.topic in self.config.latched_topics or out in self.config.latched_topics) \
+            is_latched = conn.topic in self.config.latched_topics or out in self.config.latched_topics
+            profile = (qos.tf_static_qos() if out == "/tf_static" else qos.latched_qos(10)) if is_latched \
                 else qos.stream_publisher_qos(self.config.queue_depth)
-            self._publishers[conn.id] = (self.create_publisher(cls, out, profile), out, msgtype)
-        if not self._publishers:
+            self._outputs[conn.id] = (self.create_publisher(cls, out, profile), out, msgtype, is_latched)
+        if not self._outputs:
             raise ConfigError(f"nothing to play in {self.config.bag!r} (topics {sorted(wanted) or 'all'})")
-        topics = sorted({p[1] for p in self._publishers.values()})
+        topics = sorted({p[1] for p in self._outputs.values()})
         self.get_logger().info(f"playing {self.config.bag} ({self._reader.message_count} messages, "
                                f"{self._reader.duration / 1e9:.2f} s) on {', '.join(topics)}")
 
@@ -147,7 +147,7 @@ class ReplayNode(Node):
         if not topics:
             return True
         by_topic = {}
-        for pub, out, _ in self._publishers.values():
+        for pub, out, *_ in self._outputs.values():
             by_topic.setdefault(out, pub)
         missing = [t for t in topics if t not in by_topic]
         if missing:
@@ -205,7 +205,12 @@ class ReplayNode(Node):
             time.sleep(cfg.start_delay_s)
         start = reader.start_time + int(cfg.start_offset_s * 1e9)
         stop = reader.start_time + int(cfg.end_offset_s * 1e9) if cfg.end_offset_s > 0 else None
-        connections = [c for c in reader.connections if c.id in self._publishers]
+        connections = [c for c in reader.connections if c.id in self._outputs]
+        latched = [c for c in connections if self._outputs[c.id][3]]
+        if latched and start > reader.start_time:
+            # Latched state recorded before the start offset (e.g. /tf_static at t = 0) is still in force.
+            for conn, _t, raw in reader.messages(connections=latched, start=reader.start_time, stop=start):
+                self._outputs[conn.id][0].publish(bytes(raw))
         while True:
             wall_t0 = time.perf_counter()
             last_clock = [-1e9]
@@ -215,7 +220,7 @@ class ReplayNode(Node):
                 due = wall_t0 + (t_ns - start) / 1e9 / cfg.rate
                 if not self._sleep_until(due, start, wall_t0, last_clock):
                     return
-                pub = self._publishers[conn.id][0]
+                pub = self._outputs[conn.id][0]
                 pub.publish(bytes(raw))
                 count += 1
             self.published += count

@@ -1,0 +1,171 @@
+"""replay_node and evaluator_node as processes: what they publish and write, checked on known inputs."""
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from ros_harness import NodeProcess, Peer, private_domain
+
+pytestmark = pytest.mark.ros
+
+DOMAIN = private_domain(__name__)
+
+
+@pytest.fixture(scope="module")
+def peer():
+    p = Peer(DOMAIN, "replay_eval_peer")
+    yield p
+    p.close()
+
+
+def _write_bag(path, n=100, period_ns=10_000_000, t0=5_000_000_000, storage="mcap"):
+    """A recording with /chatter (std_msgs/String 'msg <i>' every 10 ms) and one /tf_static at the start."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    String = ts.types["std_msgs/msg/String"]
+    TFMessage = ts.types["tf2_msgs/msg/TFMessage"]
+    TransformStamped = ts.types["geometry_msgs/msg/TransformStamped"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    Transform = ts.types["geometry_msgs/msg/Transform"]
+    Vector3 = ts.types["geometry_msgs/msg/Vector3"]
+    Quaternion = ts.types["geometry_msgs/msg/Quaternion"]
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        tf = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+        chatter = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        stamp = Time(sec=t0 // 10**9, nanosec=t0 % 10**9)
+        tfm = TFMessage(transforms=[TransformStamped(
+            header=Header(stamp=stamp, frame_id="camera"), child_frame_id="lidar",
+            transform=Transform(translation=Vector3(x=0.1, y=0.2, z=0.3), rotation=Quaternion(x=0., y=0., z=0., w=1.)))])
+        w.write(tf, t0, ts.serialize_cdr(tfm, "tf2_msgs/msg/TFMessage"))
+        for i in range(n):
+            w.write(chatter, t0 + i * period_ns, ts.serialize_cdr(String(data=f"msg {i}"), "std_msgs/msg/String"))
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_replay_offsets_rate_remap_clock_and_clean_exit(peer, tmp_path, storage):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+    from tf2_msgs.msg import TFMessage
+
+    bag = tmp_path / f"bag_{storage}"
+    _write_bag(bag, storage=storage)
+    topic = f"/talk_{storage}"
+    received = peer.collect(String, topic, QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    arrival: list = []
+    peer.node.create_subscription(String, topic, lambda m: arrival.append(time.monotonic()),
+                                  QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    clocks = peer.collect(Clock, "/clock", QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
+    tf = peer.collect(TFMessage, "/tf_static", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                                                          durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    node = NodeProcess("replay_node", DOMAIN, tmp_path, node_name=f"replay_{storage}", params={
+        "replay.bag": str(bag), "replay.rate": 2.0, "replay.start_offset_s": 0.2, "replay.end_offset_s": 0.6,
+        "replay.remap": [f"/chatter:={topic}"], "replay.wait_for_subscribers": [topic]})
+    rc = node.wait_exit(timeout=60)
+    assert rc == 0, node.log
+    peer.wait_for(lambda: len(received) >= 40, 5, "40 messages")
+    # [0.2 s, 0.6 s) of a 100 Hz topic starting at the first message: messages 20 .. 59, in order
+    assert [m.data for m in received] == [f"msg {i}" for i in range(20, 60)]
+    # 0.39 s of recording at rate 2 takes ~0.195 s of wall time
+    span = arrival[-1] - arrival[0]
+    assert 0.12 < span < 0.6, span
+    assert len(tf) == 1 and tf[0].transforms[0].child_frame_id == "lidar"
+    assert tf[0].transforms[0].transform.translation.y == pytest.approx(0.2)
+    ns = [c.clock.sec * 10**9 + c.clock.nanosec for c in clocks]
+    assert ns and min(ns) >= 5_200_000_000 and max(ns) <= 5_600_000_000 + 10**8
+    assert "end of recording" in node.log
+
+
+def test_replay_loop_jumps_back_and_stops_on_sigint(peer, tmp_path):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    bag = tmp_path / "loop_bag"
+    _write_bag(bag, n=20)
+    received = peer.collect(String, "/loop_chatter", QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE))
+    node = NodeProcess("replay_node", DOMAIN, tmp_path, node_name="replay_loop", params={
+        "replay.bag": str(bag), "replay.loop": True, "replay.rate": 4.0, "replay.topics": ["/chatter"],
+        "replay.remap": ["/chatter:=/loop_chatter"], "replay.wait_for_subscribers": ["/loop_chatter"]})
+    peer.wait_for(lambda: len(received) >= 50, 30, "two and a half loops")
+    node.wait_for_log(r"loop 2 done")
+    assert node.running()
+    node.assert_clean_exit(signal.SIGTERM)
+    data = [m.data for m in received[:40]]
+    assert data == [f"msg {i}" for i in range(20)] * 2
+
+
+def test_replay_bad_bag_is_a_clear_error(tmp_path):
+    node = NodeProcess("replay_node", DOMAIN, tmp_path, node_name="replay_bad",
+                       params={"replay.bag": str(tmp_path / "missing_bag")})
+    rc = node.wait_exit(timeout=30)
+    assert rc == 2
+    assert "missing_bag" in node.log and "does not exist" in node.log
+
+
+def _gt_image(values, stamp_ns):
+    from levstereo_ros.conversions import array_to_image
+
+    return array_to_image(np.asarray(values, dtype=np.float32), stamp_ns=stamp_ns, frame_id="left")
+
+
+def test_evaluator_matches_by_stamp_and_writes_csv_json(peer, tmp_path):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+    from stereo_msgs.msg import DisparityImage
+
+    from levstereo_ros.conversions import make_disparity_image
+
+    qos = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE)
+    csv_path, json_path = tmp_path / "eval" / "frames.csv", tmp_path / "eval" / "summary.json"
+    requests = peer.collect(Header, "/disparity/request", qos)
+    gt_pub = peer.publisher(Image, "/disparity/gt", qos)
+    pred_pub = peer.publisher(DisparityImage, "/disparity", qos)
+    node = NodeProcess("evaluator_node", DOMAIN, tmp_path, params={
+        "evaluator.csv_path": str(csv_path), "evaluator.json_path": str(json_path),
+        "evaluator.summary_every": 1, "evaluator.request_at_gt": True, "evaluator.label": "unit"})
+    peer.wait_for_subscribers(gt_pub)
+    peer.wait_for_subscribers(pred_pub)
+    peer.wait_for_publishers("/disparity/request")
+    gt = np.full((4, 6), 10.0, np.float32)
+    gt[0, 0] = 0  # invalid GT pixel: never scored
+    t1, t2 = 1_000_000_000, 1_100_000_000
+    gt_pub.publish(_gt_image(gt, t1))
+    gt_pub.publish(_gt_image(gt, t2))
+    peer.wait_for(lambda: len(requests) >= 2, 10, "two requests")
+    assert [r.stamp.sec * 10**9 + r.stamp.nanosec for r in requests] == [t1, t2]
+
+    def pred(values, t):
+        return make_disparity_image(np.asarray(values, np.float32), stamp_ns=t, frame_id="left", focal=100.0,
+                                    baseline=0.5, max_disparity=64)
+
+    p1 = np.full((4, 6), 10.5, np.float32)  # all within 1 px
+    p2 = gt.copy()
+    p2[:2, :] += 1.5  # rows 0..1 off by 1.5 px: 11 of 23 valid pixels
+    pred_pub.publish(pred(p1, t1 + 1_000_000))  # 1 ms late: matches t1
+    pred_pub.publish(pred(p2, t2 - 2_000_000))  # 2 ms early: matches t2
+    pred_pub.publish(pred(p1, t2 + 200_000_000))  # no GT near: unmatched
+    node.wait_for_log(r"2 frames: 1PE")
+    node.assert_clean_exit()
+    summary = json.loads(json_path.read_text())
+    e1PE = (0.0 + 100 * 11 / 23) / 2
+    eMAE = (0.5 * 23 / 23 + 1.5 * 11 / 23) / 2
+    assert summary["frames"] == 2 and summary["label"] == "unit"
+    assert summary["mean"]["1PE"] == pytest.approx(e1PE)
+    assert summary["mean"]["2PE"] == pytest.approx(0.0)
+    assert summary["mean"]["MAE"] == pytest.approx(eMAE)
+    assert summary["unmatched_predictions"] == 1
+    rows = list(csv.DictReader(csv_path.open()))
+    assert [int(r["gt_stamp_ns"]) for r in rows] == [t1, t2]
+    assert float(rows[0]["dt_ms"]) == pytest.approx(1.0) and float(rows[1]["dt_ms"]) == pytest.approx(-2.0)
+    assert float(rows[1]["1PE"]) == pytest.approx(100 * 11 / 23)
+    assert float(rows[0]["MAE"]) == pytest.approx(0.5)
