@@ -26,7 +26,8 @@ from ..calibration import StereoCalibration
 from ..events import Events
 from .errors import DatasetFormatError, first_existing, h5_dataset, open_h5, read_slice, require_file
 from .eventfile import DSEC_EVENTS_LAYOUT, NS_PER_US, MsIndexedEvents
-from .records import DisparityFrame, HintMap, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
+from ..geometry import HintMap, disparity_to_points
+from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
 from .rectify import rectified_coordinates, rectify_events
 
 WIDTH, HEIGHT = 640, 480  # every real DSEC event camera; the reader takes the size from cam_to_cam.yaml
@@ -508,7 +509,7 @@ class DsecSequence:
             return None
         self._check_index(index)
         t = int(self.timestamps_ns[index])
-        return HintMap(t, read_disparity_png(self._raw_pngs[index], self.width, self.height), "disparity/raw")
+        return HintMap(read_disparity_png(self._raw_pngs[index], self.width, self.height), t)
 
     def _check_index(self, index: int) -> None:
         if not 0 <= index < self.num_frames:
@@ -552,24 +553,12 @@ class DsecSequence:
         hint = self.hints(index)
         if hint is None:
             return None
-        xyz_cam = disparity_to_camera_points(hint.disparity, self.calibration)
+        cal = self.calibration
+        xyz_cam = disparity_to_points(hint.disparity, cal.P_left, cal.P_right)
         T_lidar_cam = np.linalg.inv(self.calibration.T_cam_lidar)
         xyz = (xyz_cam.astype(np.float64) @ T_lidar_cam[:3, :3].T + T_lidar_cam[:3, 3]).astype(np.float32)
         elev = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
         ring = np.abs(elev[:, None] - VLP16_ELEVATIONS_DEG[None, :]).argmin(axis=1).astype(np.uint16)
         n = xyz.shape[0]
-        return LidarScan(hint.t_ns, xyz, np.zeros(n, np.float32), ring, np.zeros(n, np.float32), "disparity/raw")
+        return LidarScan(hint.t_z, xyz, np.zeros(n, np.float32), ring, np.zeros(n, np.float32), "disparity/raw")
 
-
-def disparity_to_camera_points(disparity: np.ndarray, calibration: StereoCalibration) -> np.ndarray:
-    """(N, 3) float32 rectified-left-camera points of the valid pixels of a disparity map (row-major order).
-
-    The inverse of projecting with ``P_left`` and ``d = f·b/z``.
-    """
-    v, u = np.nonzero(disparity > 0)
-    z = calibration.disparity_to_depth(disparity[v, u]).astype(np.float64)
-    f, cx, cy = calibration.focal, calibration.cx, calibration.cy
-    fy = float(calibration.P_left[1, 1])
-    x = (u - cx) * z / f
-    y = (v - cy) * z / fy
-    return np.stack([x, y, z], axis=1).astype(np.float32)

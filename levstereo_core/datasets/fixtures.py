@@ -10,6 +10,7 @@ The individual writers (``write_dsec_events_h5`` …) are public too, for tests 
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -414,3 +415,248 @@ def write_velodyne_bag(path: Path, scans: list) -> Path:
                       linear_acceleration=Vec3(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=np.zeros(9))
             w.write(c_imu, stamp_ns, store.serialize_ros1(imu, Imu.__msgtype__))
     return path
+
+
+# ============================================================================================== M3ED
+
+OUSTER_PACKET_BYTES = 12_609  # 16 columns x 788 bytes + 1 padding byte (ouster_ros stores buf as size + 1)
+OUSTER_COLUMNS_PER_PACKET = 16
+OUSTER_PACKETS_PER_SWEEP = 128
+_OUSTER_PIXEL = np.dtype([("range", "<u4"), ("reflectivity", "<u2"), ("signal", "<u2"), ("noise", "<u2"),
+                          ("unused", "<u2")])
+OUSTER_COLUMN_DTYPE = np.dtype([("timestamp", "<u8"), ("measurement_id", "<u2"), ("frame_id", "<u2"),
+                                ("encoder_count", "<u4"), ("pixels", _OUSTER_PIXEL, (64,)), ("status", "<u4")])
+assert OUSTER_COLUMN_DTYPE.itemsize == 788
+
+
+@dataclass
+class M3edCameraParams:
+    """The Prophesee + Ouster calibration the M3ED fixture writes."""
+
+    width: int
+    height: int
+    K: dict  # side -> 3x3
+    D: dict  # side -> (4,) radtan
+    T_to_prophesee_left: dict  # side -> 4x4 (identity for left)
+    T_left_lidar: np.ndarray  # 4x4 Ouster sensor frame -> raw prophesee-left
+    beam_altitudes_deg: np.ndarray  # (64,) top beam first
+    baseline: float
+
+
+def m3ed_camera_params(width: int = 64, height: int = 48, baseline: float = 0.12) -> M3edCameraParams:
+    """An M3ED-like Prophesee pair (scaled from 1280×720) with an Ouster OS1-64 above it."""
+    s = width / 1280.0
+    K = {"left": np.array([[1031.9 * s, 0, 0.5 * width + 8 * s], [0, 1032.2 * s, 0.5 * height - 6 * s], [0, 0, 1]]),
+         "right": np.array([[1029.4 * s, 0, 0.5 * width - 10 * s], [0, 1029.8 * s, 0.5 * height + 4 * s],
+                            [0, 0, 1]])}
+    D = {"left": np.array([-0.061, 0.104, 0.0004, -0.0002]), "right": np.array([-0.058, 0.098, -0.0003, 0.0005])}
+    T_right = rigid(rotation_xyz(0.002, -0.004, 0.001), [baseline, 0.0015, -0.001])
+    T_left_lidar = rigid(rotation_xyz(-0.005, 0.01, 0.003) @ CAMERA_FROM_LIDAR_AXES, [0.02, -0.09, -0.04])
+    return M3edCameraParams(width, height, K, D, {"left": np.eye(4), "right": T_right}, T_left_lidar,
+                            np.linspace(16.6, -16.6, 64), baseline)
+
+
+@dataclass
+class M3edFixture:
+    """What :func:`make_m3ed_sequence` wrote (file units: µs, metres)."""
+
+    folder: Path
+    name: str
+    data_path: Path
+    depth_gt_path: Path | None
+    pose_gt_path: Path | None
+    params: M3edCameraParams
+    events: dict  # side -> {"x", "y", "t" (µs), "p"} as stored
+    ts_us: np.ndarray
+    Cn_T_C0: np.ndarray  # (G, 4, 4)
+    Ln_T_L0: np.ndarray  # (G, 4, 4)
+    depth: np.ndarray | None  # (G, H, W) float32 with inf holes, as stored
+    plane_normal: np.ndarray  # the scene plane n·p = c in the C0 (first camera) frame
+    plane_offset: float
+    ouster_ts_start: np.ndarray | None = None
+
+    def plane_in_camera(self, Cn_T_C0: np.ndarray) -> tuple[np.ndarray, float]:
+        """(n, c) of the scene plane ``n·p = c`` in the camera frame given by the pose ``Cn_T_C0``."""
+        R, t = Cn_T_C0[:3, :3], Cn_T_C0[:3, 3]
+        n = R @ self.plane_normal
+        return n, float(self.plane_offset + n @ t)
+
+
+def m3ed_camera_trajectory(ts_us: np.ndarray, speed: float = 2.0, yaw_rate: float = 0.3) -> np.ndarray:
+    """``Cn_T_C0`` for a camera driving forward along its z at ``speed`` m/s while yawing at ``yaw_rate`` rad/s."""
+    out = []
+    for t in (ts_us - ts_us[0]) / 1e6:
+        W_T_C = rigid(rotation_xyz(0.0, yaw_rate * t, 0.02 * t), [0.1 * t, 0.0, speed * t])
+        out.append(np.linalg.inv(W_T_C))
+    return np.asarray(out)
+
+
+def _plane_depth(n: np.ndarray, c: float, rays: np.ndarray) -> np.ndarray:
+    """z of the intersection of rays (…, 3) with z = 1 and the plane n·p = c (inf where not in front)."""
+    denom = rays @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = c / denom
+    z[~np.isfinite(z) | (z <= 0.05) | (z > 250)] = np.inf
+    return z
+
+
+def _ouster_metadata(altitudes_deg: np.ndarray) -> str:
+    """A legacy Ouster sensor-info JSON (the fields a decoder needs; identity lidar_to_sensor_transform)."""
+    return json.dumps({
+        "prod_line": "OS-1-64", "lidar_mode": "2048x10", "data_format": {
+            "columns_per_frame": 2048, "columns_per_packet": 16, "pixels_per_column": 64,
+            "udp_profile_lidar": "LEGACY", "column_window": [0, 2047]},
+        "beam_altitude_angles": [float(a) for a in altitudes_deg],
+        "beam_azimuth_angles": [0.0] * 64,
+        "lidar_origin_to_beam_origin_mm": 0.0,
+        "lidar_to_sensor_transform": np.eye(4).ravel().tolist(),
+        "imu_to_sensor_transform": np.eye(4).ravel().tolist(),
+    })
+
+
+def ouster_sweep_packets(n_lidar: np.ndarray, c_lidar: float, altitudes_deg: np.ndarray, ts_start_ns: int,
+                         frame_id: int) -> np.ndarray:
+    """One 2048×64 legacy-profile sweep of a LiDAR looking at the plane ``n·p = c`` (LiDAR frame), as
+    (128, 12609) uint8 packets. Ranges follow the Ouster manual's XYZ formula with zero beam offsets."""
+    cols = np.arange(2048)
+    theta = 2 * np.pi * (1 - cols / 2048.0)  # encoder angle of each column
+    phi = np.radians(np.asarray(altitudes_deg, np.float64))
+    dirs = np.stack([np.cos(theta)[:, None] * np.cos(phi)[None, :], np.sin(theta)[:, None] * np.cos(phi)[None, :],
+                     np.broadcast_to(np.sin(phi)[None, :], (2048, 64))], axis=-1)  # (2048, 64, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = c_lidar / (dirs @ n_lidar)
+    r[~np.isfinite(r) | (r <= 0.3) | (r > 120)] = 0
+    col = np.zeros(2048, OUSTER_COLUMN_DTYPE)
+    col["timestamp"] = ts_start_ns + (cols * 100_000_000) // 2048
+    col["measurement_id"] = cols
+    col["frame_id"] = frame_id
+    col["encoder_count"] = cols * 44
+    col["pixels"]["range"] = np.round(r * 1000).astype(np.uint32)
+    col["pixels"]["reflectivity"] = 100
+    col["pixels"]["signal"] = 50
+    col["pixels"]["noise"] = 5
+    col["status"] = 0xFFFFFFFF
+    body = np.frombuffer(col.tobytes(), np.uint8).reshape(OUSTER_PACKETS_PER_SWEEP, OUSTER_COLUMNS_PER_PACKET * 788)
+    return np.concatenate([body, np.zeros((OUSTER_PACKETS_PER_SWEEP, 1), np.uint8)], axis=1)
+
+
+def _write_m3ed_calib(group, K, D, width, height, T) -> None:
+    import h5py
+
+    c = group.create_group("calib")
+    c.create_dataset("intrinsics", data=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
+    c.create_dataset("distortion_coeffs", data=np.asarray(D, np.float64))
+    c.create_dataset("distortion_model", data="radtan", dtype=h5py.string_dtype())
+    c.create_dataset("camera_model", data="pinhole", dtype=h5py.string_dtype())
+    c.create_dataset("resolution", data=np.array([width, height], np.int64))
+    c.create_dataset("T_to_prophesee_left", data=np.asarray(T, np.float64))
+
+
+def make_m3ed_sequence(folder: Path, name: str = "car_urban_day_synthetic", *, seed: int = 0, width: int = 64,
+                       height: int = 48, num_events: int = 3000, num_frames: int = 5, with_depth: bool = True,
+                       with_pose_gt: bool = False, with_ouster: bool = True, ts_float: bool = False,
+                       t_start_us: int = 1_000_000) -> M3edFixture:
+    """Write ``<folder>/<name>_data.h5`` and ``<name>_depth_gt.h5`` in M3ED's layout (spec §2, checklist §4).
+
+    The scene is one plane seen by a camera driving forward while yawing; GT samples are 100 ms apart; events are
+    random (their content is not tied to the scene). ``ts_float`` stores the GT ``ts`` as float64 (2023 release).
+    With ``with_ouster`` the ``/ouster`` group holds one legacy-profile packet sweep per GT sample.
+    """
+    import h5py
+
+    rng = np.random.default_rng(seed)
+    params = m3ed_camera_params(width, height)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ts_us = t_start_us + np.arange(num_frames, dtype=np.int64) * 100_000
+    Cn_T_C0 = m3ed_camera_trajectory(ts_us)
+    T_cl = params.T_left_lidar
+    Ln_T_L0 = np.asarray([np.linalg.inv(T_cl) @ T @ T_cl for T in Cn_T_C0])
+    n0 = np.array([0.05, 0.12, 1.0])
+    n0 /= np.linalg.norm(n0)
+    fx = M3edFixture(folder=folder, name=name, data_path=folder / f"{name}_data.h5", depth_gt_path=None,
+                     pose_gt_path=None, params=params, events={}, ts_us=ts_us, Cn_T_C0=Cn_T_C0, Ln_T_L0=Ln_T_L0,
+                     depth=None, plane_normal=n0, plane_offset=3.0)
+
+    lzf = dict(compression="lzf", maxshape=(None,))
+    with h5py.File(fx.data_path, "w") as h5:
+        h5.attrs["version"] = "synthetic-fixture"
+        h5.attrs["raw_bag_name"] = f"{name}.bag"
+        h5.attrs["creation_date"] = "2024-01-01 00:00:00"
+        for side in ("left", "right"):
+            ev = synthetic_events(rng, num_events, width, height, int(ts_us[-1] - ts_us[0]) + 100_000,
+                                  gap_us=(130_000, 152_000))
+            ev["t"] = ev["t"] + (t_start_us - 50_000)
+            ev["p"] = ev["p"].astype(np.int8)
+            fx.events[side] = ev
+            g = h5.create_group(f"prophesee/{side}")
+            chunk = (min(40_000, num_events),)
+            g.create_dataset("x", data=ev["x"].astype("<u2"), chunks=chunk, **lzf)
+            g.create_dataset("y", data=ev["y"].astype("<u2"), chunks=chunk, **lzf)
+            g.create_dataset("t", data=ev["t"].astype("<i8"), chunks=chunk, **lzf)
+            g.create_dataset("p", data=ev["p"].astype("i1"), chunks=chunk, **lzf)
+            # M3ED's index does not cover the last partial millisecond: floor(t_last / 1000) entries.
+            g.create_dataset("ms_map_idx", data=compute_ms_index(ev["t"], int(ev["t"][-1] // 1000)))
+            _write_m3ed_calib(g, params.K[side], params.D[side], width, height, params.T_to_prophesee_left[side])
+        if with_ouster:
+            o = h5.create_group("ouster")
+            o.create_dataset("metadata", data=_ouster_metadata(params.beam_altitudes_deg),
+                             dtype=h5py.string_dtype())
+            ts_start = ts_us - 50_000
+            sweeps = []
+            for k, T in enumerate(Cn_T_C0):
+                n_c, c_c = fx.plane_in_camera(T)
+                # Plane in the LiDAR frame: n·(R p + t) = c  ->  (Rᵀ n)·p = c − n·t.
+                n_l = T_cl[:3, :3].T @ n_c
+                c_l = c_c - float(n_c @ T_cl[:3, 3])
+                sweeps.append(ouster_sweep_packets(n_l, c_l, params.beam_altitudes_deg, int(ts_start[k]) * 1000,
+                                                   100 + k))
+            o.create_dataset("data", data=np.asarray(sweeps, np.uint8), chunks=(1, 128, OUSTER_PACKET_BYTES),
+                             compression="lzf")
+            o.create_dataset("ts_start", data=ts_start.astype(np.int64))
+            o.create_dataset("ts_end", data=(ts_start + 99_951).astype(np.int64))
+            for side in ("left", "right"):
+                o.create_dataset(f"ts_start_map_prophesee_{side}_t",
+                                 data=np.searchsorted(fx.events[side]["t"], ts_start).astype(np.uint64))
+            _write_m3ed_calib_lidar(o, T_cl)
+            fx.ouster_ts_start = ts_start
+
+    from .rectify import forward_rectify_map
+
+    rays_xy = forward_rectify_map(params.K["left"], params.D["left"], np.eye(3), np.hstack([np.eye(3), np.zeros((3, 1))]),
+                                  width, height).astype(np.float64)
+    rays = np.concatenate([rays_xy, np.ones((height, width, 1))], axis=-1)
+    depth = []
+    for T in Cn_T_C0:
+        n_c, c_c = fx.plane_in_camera(T)
+        z = _plane_depth(n_c, c_c, rays).astype(np.float32)
+        z[: max(1, height // 10)] = np.inf  # sky
+        z[rng.random(z.shape) < 0.08] = np.inf
+        depth.append(z)
+    fx.depth = np.asarray(depth, np.float32)
+
+    def write_gt(path: Path, with_depth_ds: bool) -> Path:
+        with h5py.File(path, "w") as h5:
+            h5.attrs["version"] = "synthetic-fixture"
+            h5.attrs["creation_date"] = "2024-01-01 00:00:00"
+            h5.attrs["cam_name"] = "/prophesee/left"
+            h5.create_dataset("ts", data=ts_us.astype(np.float64) if ts_float else ts_us.astype(np.int64))
+            h5.create_dataset("Ln_T_L0", data=Ln_T_L0)
+            h5.create_dataset("Cn_T_C0", data=Cn_T_C0)
+            h5.create_dataset("ts_map_prophesee_left",
+                              data=np.searchsorted(fx.events["left"]["t"], ts_us).astype(np.uint64))
+            if with_depth_ds:
+                h5.create_dataset("depth/prophesee/left", data=fx.depth, chunks=(1, height, width),
+                                  compression="lzf")
+        return path
+
+    if with_depth:
+        fx.depth_gt_path = write_gt(folder / f"{name}_depth_gt.h5", True)
+    if with_pose_gt:
+        fx.pose_gt_path = write_gt(folder / f"{name}_pose_gt.h5", False)
+    return fx
+
+
+def _write_m3ed_calib_lidar(group, T_left_lidar: np.ndarray) -> None:
+    c = group.create_group("calib")
+    c.create_dataset("T_to_prophesee_left", data=np.asarray(T_left_lidar, np.float64))

@@ -1,4 +1,7 @@
-"""Plain records the dataset readers return: frames, hint maps, LiDAR scans and raw camera models."""
+"""Plain records the dataset readers return: GT frames, LiDAR scans and raw camera models.
+
+Hint maps are :class:`levstereo_core.geometry.HintMap` (disparity + ``t_z``), the core's one hint type.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,21 +22,6 @@ class DisparityFrame:
     index: int
     t_ns: int
     disparity: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class HintMap:
-    """A sparse LiDAR disparity map (hints) in the rectified left view.
-
-    Attributes:
-        t_ns: ``t_z``, the time the LiDAR content belongs to (ns, dataset clock).
-        disparity: (H, W) float32, 0 = no hint.
-        source: where it came from, e.g. ``"disparity/raw"``, ``"ouster"``, ``"gt-depth sampled on 64 lines"``.
-    """
-
-    t_ns: int
-    disparity: np.ndarray
-    source: str
 
 
 @dataclass(frozen=True, eq=False)
