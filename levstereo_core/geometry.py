@@ -187,27 +187,27 @@ def project_scan(points_xyz, calibration: StereoCalibration, t_z: int) -> HintMa
 
 # ---------------------------------------------------------------------------------------------- hint points
 @kernel
-def _count_hints(disparity):
+def _collect_hints(flat, words, width, xs, ys, ds):
+    """One row-major pass over the map; ``words`` views pairs of pixels as uint64 so that the (mostly zero)
+    empty pixels are skipped two at a time. Returns the number of hints written."""
     n = 0
-    for y in range(disparity.shape[0]):
-        for x in range(disparity.shape[1]):
-            d = disparity[y, x]
-            if d > 0.0 and d < np.inf:
-                n += 1
+    for w in range(words.shape[0]):
+        if words[w] != 0:
+            for i in range(2 * w, 2 * w + 2):
+                d = flat[i]
+                if d > 0.0 and d < np.inf:  # excludes 0, negatives, NaN and inf
+                    xs[n] = i % width
+                    ys[n] = i // width
+                    ds[n] = d
+                    n += 1
+    for i in range(2 * words.shape[0], flat.shape[0]):
+        d = flat[i]
+        if d > 0.0 and d < np.inf:
+            xs[n] = i % width
+            ys[n] = i // width
+            ds[n] = d
+            n += 1
     return n
-
-
-@kernel
-def _collect_hints(disparity, xs, ys, ds):
-    n = 0
-    for y in range(disparity.shape[0]):
-        for x in range(disparity.shape[1]):
-            d = disparity[y, x]
-            if d > 0.0 and d < np.inf:
-                xs[n] = x
-                ys[n] = y
-                ds[n] = d
-                n += 1
 
 
 def hint_points(disparity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -220,13 +220,17 @@ def hint_points(disparity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
         raise GeometryError(f"hint map must be (H, W), got shape {disparity.shape}")
     if disparity.dtype != np.float32 or not disparity.flags.c_contiguous:
         disparity = np.ascontiguousarray(disparity, dtype=np.float32)
-    n = _count_hints(disparity)
-    xs = np.empty(n, dtype=np.int32)
-    ys = np.empty(n, dtype=np.int32)
-    ds = np.empty(n, dtype=np.float32)
-    if n:
-        _collect_hints(disparity, xs, ys, ds)
-    return xs, ys, ds
+    flat = disparity.reshape(-1)
+    if flat.ctypes.data % 8 == 0:
+        words = flat[: 2 * (flat.shape[0] // 2)].view(np.uint64)
+    else:
+        words = np.empty(0, dtype=np.uint64)
+    cap = flat.shape[0]
+    xs = np.empty(cap, dtype=np.int32)
+    ys = np.empty(cap, dtype=np.int32)
+    ds = np.empty(cap, dtype=np.float32)
+    n = _collect_hints(flat, words, disparity.shape[1], xs, ys, ds)
+    return xs[:n].copy(), ys[:n].copy(), ds[:n].copy()
 
 
 # ---------------------------------------------------------------------------------------------- inverse

@@ -20,6 +20,7 @@ decisions are identical on the same input.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +44,12 @@ class OcclusionConfig:
 
 @kernel
 def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, omega, owner, keep):
-    """keep[i] = hint i survives the heuristic. ``omega`` (H, W) float32 must be zero; ``owner`` scratch."""
+    """keep[i] = hint i survives the heuristic.
+
+    Scratch grids (H, W): ``omega`` float32 must be all zero on entry and is all zero again on return (only
+    the warped hint pixels are written, and they are cleared at the end); ``owner`` int32 needs no
+    initialisation.
+    """
     n = xs.shape[0]
     # 1. forward warp with a max z-buffer on disparity
     xr = np.empty(n, dtype=np.int64)
@@ -59,11 +65,16 @@ def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, omega, own
     # winners: the hint whose value is stored at its right pixel
     for i in range(n):
         x_r = xr[i]
-        if x_r >= 0 and x_r <= width - 1 and owner[ys[i], x_r] == i and omega[ys[i], x_r] == ds[i]:
+        if x_r >= 0 and x_r <= width - 1 and owner[ys[i], x_r] == i:
             keep[i] = True
-    # 2. weighted-window rejection, driven by each foreground winner p
+    # 2. weighted-window rejection, driven by each foreground winner p. The penalty table holds exactly the
+    # official expression l·(g·|dx| + (1 − g)·|dy|), so the comparison below is bit-identical to it.
     hx = rx // 2
     hy = ry // 2
+    pen = np.empty((hy + 1 + hy + 1, 2 * hx + 1), dtype=np.float64)
+    for dy in range(-hy - 1, hy + 1):
+        for dx in range(-hx, hx + 1):
+            pen[dy + hy + 1, dx + hx] = slope * (gx * abs(dx) + (1.0 - gx) * abs(dy))
     rejected = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         if not keep[i]:
@@ -71,21 +82,39 @@ def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, omega, own
         y = ys[i]
         x_r = xr[i]
         fg = omega[y, x_r]
-        for dx in range(-hx, hx + 1):
-            for dy in range(-hy - 1, hy + 1):
-                qy = y + dy
-                qx = x_r + dx
-                if qy < 0 or qy > height - 1 or qx < 0 or qx > width - 1:
-                    continue
+        if np.float64(fg) <= threshold:  # even a zero background could not exceed the threshold
+            continue
+        y_lo = max(y - hy - 1, 0)
+        y_hi = min(y + hy, height - 1)
+        x_lo = max(x_r - hx, 0)
+        x_hi = min(x_r + hx, width - 1)
+        for qy in range(y_lo, y_hi + 1):
+            for qx in range(x_lo, x_hi + 1):
                 bg = omega[qy, qx]
                 if bg > 0 and bg < fg:
                     diff = np.float32(fg - bg)  # float32 difference, as the official float32 maps give
-                    if np.float64(diff) - slope * (gx * abs(dx) + (1.0 - gx) * abs(dy)) > threshold:
+                    if np.float64(diff) - pen[qy - y + hy + 1, qx - x_r + hx] > threshold:
                         rejected[owner[qy, qx]] = True
-    # 3. un-warp: a hint is visible iff it won its right pixel and was not rejected
+    # 3. un-warp: a hint is visible iff it won its right pixel and was not rejected; then clear the scratch
     for i in range(n):
         if keep[i] and rejected[i]:
             keep[i] = False
+    for i in range(n):
+        x_r = xr[i]
+        if x_r >= 0 and x_r <= width - 1:
+            omega[ys[i], x_r] = 0.0
+
+
+_scratch = threading.local()
+
+
+def _scratch_grids(height: int, width: int):
+    """Per-thread zeroed scratch grids, reused across calls (the kernel leaves them zeroed)."""
+    grids = getattr(_scratch, "grids", None)
+    if grids is None or grids[0].shape != (height, width):
+        grids = (np.zeros((height, width), np.float32), np.empty((height, width), np.int32))
+        _scratch.grids = grids
+    return grids
 
 
 def _check_config(config: OcclusionConfig) -> OcclusionConfig:
@@ -112,8 +141,7 @@ def visible_hints(xs, ys, ds, height: int, width: int, config: OcclusionConfig |
     keep = np.empty(xs.shape[0], dtype=np.bool_)
     if xs.shape[0] == 0:
         return keep
-    omega = np.zeros((height, width), dtype=np.float32)
-    owner = np.empty((height, width), dtype=np.int32)
+    omega, owner = _scratch_grids(int(height), int(width))
     _visible(xs, ys, ds, int(height), int(width), int(config.window_x), int(config.window_y),
              float(config.slope), float(config.weight_x), float(config.threshold), omega, owner, keep)
     return keep

@@ -269,16 +269,34 @@ def _write_events(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height
 
 
 @kernel
+def _copy_t_counting(real_t, lo, hi, out_t, dst, first):
+    """out_t[dst:dst + hi − lo] = real_t[lo:hi]; returns how many real_t[i] < real_t[i − 1] for i in (first, hi).
+
+    Fused so the sortedness check costs no extra pass over the stream (branch-free, vectorisable).
+    """
+    decreases = 0
+    if hi > lo and lo == first:
+        out_t[dst] = real_t[lo]
+        dst += 1
+        lo += 1
+    for i in range(lo, hi):
+        out_t[dst + i - lo] = real_t[i]
+        decreases += real_t[i] < real_t[i - 1]
+    return decreases
+
+
+@kernel
 def _merge(real_x, real_y, real_t, real_p, start, fake_x, fake_y, fake_t, fake_p, slot_t, slot_off,
            out_x, out_y, out_t, out_p):
     """Merge the sorted fictitious events (slot blocks) into ``real[start:]``; each block after real t <= τ.
 
-    Returns the index of the first time decrease found in the real stream (−1 if sorted).
+    One pass: B + 1 contiguous copies of the real stream interleaved with the B blocks. Returns the number of
+    time decreases found in ``real[start:]`` (0 = sorted; the binary searches assume it).
     """
     n_real = real_t.shape[0]
     src = start
     dst = 0
-    unsorted_at = -1
+    decreases = 0
     for s in range(slot_t.shape[0]):
         a = slot_off[s]
         b = slot_off[s + 1]
@@ -297,8 +315,8 @@ def _merge(real_x, real_y, real_t, real_p, start, fake_x, fake_y, fake_t, fake_p
         m = lo - src
         out_x[dst:dst + m] = real_x[src:lo]
         out_y[dst:dst + m] = real_y[src:lo]
-        out_t[dst:dst + m] = real_t[src:lo]
         out_p[dst:dst + m] = real_p[src:lo]
+        decreases += _copy_t_counting(real_t, src, lo, out_t, dst, start)
         dst += m
         src = lo
         nb = b - a
@@ -310,14 +328,9 @@ def _merge(real_x, real_y, real_t, real_p, start, fake_x, fake_y, fake_t, fake_p
     m = n_real - src
     out_x[dst:dst + m] = real_x[src:]
     out_y[dst:dst + m] = real_y[src:]
-    out_t[dst:dst + m] = real_t[src:]
     out_p[dst:dst + m] = real_p[src:]
-    # sortedness of the input is a precondition of the binary search; check it cheaply on the output
-    for i in range(1, out_t.shape[0]):
-        if out_t[i] < out_t[i - 1]:
-            unsorted_at = i
-            break
-    return unsorted_at
+    decreases += _copy_t_counting(real_t, src, n_real, out_t, dst, start)
+    return decreases
 
 
 # ---------------------------------------------------------------------------------------------- API
@@ -340,9 +353,10 @@ def _merge_stream(real: Events, fake, slot_t, slot_off, drop: int, side: str) ->
     out_p = np.empty(n_out, dtype=np.int8)
     bad = _merge(real.x, real.y, real.t, real.p, start, fx, fy, ft, fp, slot_t, slot_off,
                  out_x, out_y, out_t, out_p)
-    if bad >= 0:
-        raise BTHError(f"the {side} event stream is not time-sorted (time decreases near merged index {bad}); "
-                       "BTH needs sorted input")
+    if bad:
+        first = int(np.flatnonzero(real.t[1:] < real.t[:-1])[0]) + 1
+        raise BTHError(f"the {side} event stream is not time-sorted: time decreases at {bad} places (first at "
+                       f"index {first}: {int(real.t[first - 1])} ns -> {int(real.t[first])} ns); BTH needs sorted input")
     return Events(x=out_x, y=out_y, t=out_t, p=out_p)
 
 
