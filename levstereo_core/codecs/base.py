@@ -92,7 +92,7 @@ class DecoderStats:
 
     Attributes:
         packets: payloads decoded (``decode``/``decode_until`` calls and each packet of ``decode_packets``).
-        bytes: payload bytes received.
+        bytes: payload bytes decoded (for ``decode_until``: from the resume offset on).
         events: CD events returned.
         triggers: trigger events returned (evt3).
         out_of_range: CD events dropped because ``x >= width`` or ``y >= height``.

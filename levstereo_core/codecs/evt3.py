@@ -25,7 +25,7 @@ Decoder (:class:`Evt3Decoder`, made by ``make_decoder("evt3", width, height)``) 
   call resumes there — in whatever payload it is given, like upstream (its test calls this "a hack").
 
 The kernel is one tight sequential loop over the words (the stream is stateful); the output is sized by a
-parallel pre-pass that counts an upper bound of the events. ``decode_packets`` decodes many packets in one
+branch-free pre-pass that counts an upper bound of the events. ``decode_packets`` decodes many packets in one
 kernel call.
 
 Encoder (:class:`Evt3Encoder`): the inverse, with state across packets. It emits ``TIME_HIGH`` (walking
@@ -39,16 +39,15 @@ non-decreasing time (also across packets), coordinates inside the sensor and ``w
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from levstereo_core.codecs.base import (
     C_EVENTS, C_JITTER, C_OUT_OF_RANGE, C_STARTUP, C_TRAILING, C_TRIGGERS, C_UNSUPPORTED, C_WRAPS, N_COUNTERS,
     DecodeUntilResult, DecoderStats, EncodeError, EncodedPacket, MalformedPayloadError, Triggers, add_counters,
-    as_byte_array, concat_words, word_view,
+    as_byte_array, word_view,
 )
 from levstereo_core.events import Events
-from levstereo_core.jit import kernel, parallel_kernel
+from levstereo_core.jit import kernel
 
 ENCODING = "evt3"
 WORD_BYTES = 2
@@ -75,7 +74,21 @@ S_Y, S_LOW, S_HIGH, S_POL, S_BX, S_VALID, S_MULT = range(7)
 N_STATE = 7
 
 _POPCOUNT_12 = np.array([bin(i).count("1") for i in range(4096)], dtype=np.uint8)
-_PREPASS_CHUNK = 1 << 16
+_CTZ_12 = np.array([0] + [(i & -i).bit_length() - 1 for i in range(1, 4096)], dtype=np.int64)
+
+
+def _events_in_word_table() -> np.ndarray:
+    """For every 16-bit word: the number of CD events it can emit (ADDR_X: 1, VECT_12/VECT_8: set bits)."""
+    w = np.arange(1 << 16)
+    code = w >> 12
+    table = np.zeros(1 << 16, dtype=np.uint8)
+    table[code == ADDR_X] = 1
+    table[code == VECT_12] = _POPCOUNT_12[w[code == VECT_12] & 0xFFF]
+    table[code == VECT_8] = _POPCOUNT_12[w[code == VECT_8] & 0xFF]
+    return table
+
+
+_EVENTS_IN_WORD = _events_in_word_table()
 
 # kernel return status
 _OK = 0
@@ -85,34 +98,18 @@ _UNSUPPORTED = 2
 
 # ---------------------------------------------------------------------------------------------- kernels
 @kernel
-def _chunk_upper_bounds(words, lo, hi):
+def _upper_bounds(words):
+    """Upper bounds on the CD events (ADDR_X + set vector bits) and trigger events in ``words``.
+
+    Branch-free: one 64 Ki-entry table lookup per word (the word's event count) and one compare.
+    """
     cd = 0
     trig = 0
-    for i in range(lo, hi):
+    for i in range(words.shape[0]):
         w = words[i]
-        code = w >> 12
-        if code == ADDR_X:
-            cd += 1
-        elif code == VECT_12:
-            cd += np.int64(_POPCOUNT_12[w & 0xFFF])
-        elif code == VECT_8:
-            cd += np.int64(_POPCOUNT_12[w & 0xFF])
-        elif code == EXT_TRIGGER:
-            trig += 1
+        cd += np.int64(_EVENTS_IN_WORD[w])
+        trig += np.int64((w >> 12) == EXT_TRIGGER)
     return cd, trig
-
-
-@parallel_kernel
-def _upper_bounds(words, chunk):
-    """Upper bounds on the CD events (ADDR_X + set vector bits) and trigger events in ``words``."""
-    n = words.shape[0]
-    n_chunks = (n + chunk - 1) // chunk
-    cd = np.zeros(n_chunks, dtype=np.int64)
-    trig = np.zeros(n_chunks, dtype=np.int64)
-    for c in numba.prange(n_chunks):
-        lo = c * chunk
-        cd[c], trig[c] = _chunk_upper_bounds(words, lo, min(lo + chunk, n))
-    return cd.sum(), trig.sum()
 
 
 @kernel
@@ -129,12 +126,12 @@ def _update_high(h, time_high, counters):
 
 
 @kernel
-def _decode(words, starts, state, width, height, use_limit, limit, strict,
-            out_x, out_y, out_t, out_p, trig_t, trig_edge, trig_id, counters):
-    """Decode the packets ``words[starts[k]:starts[k+1]]`` in order, carrying ``state``.
+def _decode(words, state, width, height, use_limit, limit, strict,
+            out_x, out_y, out_t, out_p, n0, trig_t, trig_edge, trig_id, nt0, counters):
+    """Decode one packet's ``words`` carrying ``state``; CD events go to ``out[n0:]``, triggers to ``trig[nt0:]``.
 
-    Returns ``(n_cd, n_trig, status, word_index)``: status 0 = all decoded; 1 = stopped at the TIME_LOW at
-    ``word_index`` whose time reached ``limit``; 2 = unsupported word at ``word_index`` (strict only).
+    Returns ``(n_cd_end, n_trig_end, status, word_index)``: status 0 = all decoded; 1 = stopped at the
+    TIME_LOW at ``word_index`` whose time reached ``limit``; 2 = unsupported word at ``word_index`` (strict).
     """
     ey = state[S_Y]
     low = state[S_LOW]
@@ -145,14 +142,13 @@ def _decode(words, starts, state, width, height, use_limit, limit, strict,
     mult = state[S_MULT]
     t_now = (high | low) * mult
     y_ok = ey < height
-    n = 0
-    nt = 0
+    n = n0
+    nt = nt0
     status = _OK
     stop = -1
-    n_packets = starts.shape[0] - 1
-    for k in range(n_packets):
-        i = starts[k]
-        end = starts[k + 1]
+    i = 0
+    end = words.shape[0]
+    if True:  # one packet (kept as a block so the start-up scan reads as a phase)
         if not valid:
             seen_high = False
             while i < end:
@@ -184,20 +180,30 @@ def _decode(words, starts, state, width, height, use_limit, limit, strict,
                 else:
                     counters[C_OUT_OF_RANGE] += 1
             elif code == VECT_12 or code == VECT_8:
-                width_bits = 12 if code == VECT_12 else 8
-                mask = w & ((1 << width_bits) - 1)
-                for b in range(width_bits):
-                    if (mask >> b) & 1:
-                        ex = (bx + b) & 0xFFFF
-                        if ex < width and y_ok:
-                            out_x[n] = ex
-                            out_y[n] = ey
-                            out_t[n] = t_now
-                            out_p[n] = pol
-                            n += 1
-                        else:
-                            counters[C_OUT_OF_RANGE] += 1
-                bx = (bx + width_bits) & 0xFFFF
+                n_bits = 12 if code == VECT_12 else 8
+                mask = w & ((1 << n_bits) - 1)
+                if y_ok and bx + n_bits <= width:
+                    # whole vector inside the sensor: visit only the set bits, in ascending order
+                    while mask:
+                        out_x[n] = bx + _CTZ_12[mask]
+                        out_y[n] = ey
+                        out_t[n] = t_now
+                        out_p[n] = pol
+                        n += 1
+                        mask &= mask - 1
+                else:
+                    for b in range(n_bits):
+                        if (mask >> b) & 1:
+                            ex = (bx + b) & 0xFFFF
+                            if ex < width and y_ok:
+                                out_x[n] = ex
+                                out_y[n] = ey
+                                out_t[n] = t_now
+                                out_p[n] = pol
+                                n += 1
+                            else:
+                                counters[C_OUT_OF_RANGE] += 1
+                bx = (bx + n_bits) & 0xFFFF
             elif code == ADDR_Y:
                 ey = w & 0x7FF
                 y_ok = ey < height
@@ -228,16 +234,14 @@ def _decode(words, starts, state, width, height, use_limit, limit, strict,
                     break
                 counters[C_UNSUPPORTED] += 1
             i += 1
-        if status != _OK:
-            break
     state[S_Y] = ey
     state[S_LOW] = low
     state[S_HIGH] = high
     state[S_POL] = pol
     state[S_BX] = bx
     state[S_VALID] = 1 if valid else 0
-    counters[C_EVENTS] += n
-    counters[C_TRIGGERS] += nt
+    counters[C_EVENTS] += n - n0
+    counters[C_TRIGGERS] += nt - nt0
     return n, nt, status, stop
 
 
@@ -290,28 +294,16 @@ class Evt3Decoder:
 
     def decode_with_triggers(self, payload, time_base: int = 0) -> tuple[Events, Triggers]:
         """Decode one packet; returns ``(cd_events, trigger_events)``."""
-        data = as_byte_array(payload)
-        self._check_length(data.shape[0])
-        words = word_view(data, WORD_BYTES, np.uint16)
-        starts = np.array([0, words.shape[0]], dtype=np.int64)
-        self.stats.packets += 1
-        self.stats.bytes += data.shape[0]
-        events, triggers, _, _ = self._run(words, starts, None, data.shape[0] % WORD_BYTES)
+        events, triggers, _, _ = self._run([as_byte_array(payload)], None)
         return events, triggers
 
     def decode_packets(self, payloads, time_bases=None) -> Events:
-        """Decode a sequence of packets in one kernel call (same result and state as ``decode`` on each)."""
+        """Decode a sequence of packets into one batch (same result and state as ``decode`` on each)."""
         return self.decode_packets_with_triggers(payloads, time_bases)[0]
 
     def decode_packets_with_triggers(self, payloads, time_bases=None) -> tuple[Events, Triggers]:
-        payloads = list(payloads)
-        if self.strict:
-            for p in payloads:
-                self._check_length(as_byte_array(p).shape[0])
-        words, starts, trailing = concat_words(payloads, WORD_BYTES, np.uint16)
-        self.stats.packets += len(payloads)
-        self.stats.bytes += int(starts[-1]) * WORD_BYTES + int(trailing.sum())
-        events, triggers, _, _ = self._run(words, starts, None, int(trailing.sum()))
+        """``decode_packets`` plus the trigger events; ``time_bases`` is ignored (evt3)."""
+        events, triggers, _, _ = self._run([as_byte_array(p) for p in payloads], None)
         return events, triggers
 
     def decode_until(self, payload, time_base: int, until_ns: int) -> DecodeUntilResult:
@@ -319,23 +311,20 @@ class Evt3Decoder:
         data = as_byte_array(payload)
         size = data.shape[0]
         start = self._resume
-        self.stats.packets += 1
-        self.stats.bytes += size
         now = self.current_time
         if now is not None and now >= until_ns:
             # upstream returns before touching the buffer, consuming nothing
+            self.stats.packets += 1
             reached = start < size
             self._resume = start if reached else 0
             return DecodeUntilResult(Events.empty(), Triggers.empty(), reached, now if reached else None, 0,
                                      self._resume)
         if start >= size:
             # upstream would read out of bounds (offset carried over from a longer payload); treat as finished
+            self.stats.packets += 1
             self._resume = 0
             return DecodeUntilResult(Events.empty(), Triggers.empty(), False, None, 0, 0)
-        self._check_length(size - start)
-        words = word_view(data[start:], WORD_BYTES, np.uint16)
-        starts = np.array([0, words.shape[0]], dtype=np.int64)
-        events, triggers, status, stop = self._run(words, starts, int(until_ns), (size - start) % WORD_BYTES)
+        events, triggers, status, stop = self._run([data[start:]], int(until_ns))
         if status == _STOPPED_AT_LIMIT:
             consumed = stop * WORD_BYTES
             next_time = self.current_time
@@ -355,17 +344,32 @@ class Evt3Decoder:
             raise MalformedPayloadError(
                 f"evt3 payload of {n_bytes} bytes has an odd length (16-bit words)", byte_offset=n_bytes - 1)
 
-    def _run(self, words, starts, limit: int | None, trailing: int):
-        n_cd, n_trig = (0, 0) if words.shape[0] == 0 else _upper_bounds(words, _PREPASS_CHUNK)
+    def _run(self, payloads: list[np.ndarray], limit: int | None):
+        """Decode ``payloads`` in order into one output; returns (events, triggers, status, stop word index)."""
+        for data in payloads:
+            self._check_length(data.shape[0])  # strict: refuse before decoding anything
+        words = [word_view(data, WORD_BYTES, np.uint16) for data in payloads]
+        bounds = [_upper_bounds(w) if w.shape[0] else (0, 0) for w in words]
+        n_cd = sum(int(b[0]) for b in bounds)
+        n_trig = sum(int(b[1]) for b in bounds)
         out = (np.empty(n_cd, np.uint16), np.empty(n_cd, np.uint16), np.empty(n_cd, np.int64),
                np.empty(n_cd, np.int8))
         trig = (np.empty(n_trig, np.int64), np.empty(n_trig, np.uint8), np.empty(n_trig, np.uint8))
         counters = np.zeros(N_COUNTERS, np.int64)
-        counters[C_TRAILING] = trailing
         use_limit = limit is not None
         lim = np.int64(min(limit, 2**63 - 1)) if use_limit else np.int64(0)
-        n, nt, status, stop = _decode(words, starts, self._state, self.width, self.height, use_limit, lim,
-                                      self.strict, *out, *trig, counters)
+        n = nt = 0
+        status = stop = 0
+        for data, w in zip(payloads, words):
+            self.stats.packets += 1
+            self.stats.bytes += data.shape[0]
+            counters[C_TRAILING] += data.shape[0] % WORD_BYTES
+            if w.shape[0] == 0:
+                continue
+            n, nt, status, stop = _decode(w, self._state, self.width, self.height, use_limit, lim, self.strict,
+                                          *out, n, *trig, nt, counters)
+            if status == _UNSUPPORTED:
+                break
         add_counters(self.stats, counters)
         n, nt = int(n), int(nt)
         if n < n_cd // 2:  # do not pin a much larger buffer behind small views
@@ -373,9 +377,9 @@ class Evt3Decoder:
         events = Events(x=out[0][:n], y=out[1][:n], t=out[2][:n], p=out[3][:n])
         triggers = Triggers(t=trig[0][:nt], edge=trig[1][:nt], id=trig[2][:nt])
         if status == _UNSUPPORTED:
-            code = int(words[stop]) >> 12
+            word = int(w[stop])
             raise MalformedPayloadError(
-                f"evt3 word {stop} (0x{int(words[stop]):04x}) has the unsupported type code 0x{code:X}",
+                f"evt3 word {stop} (0x{word:04x}) has the unsupported type code 0x{word >> 12:X}",
                 byte_offset=int(stop) * WORD_BYTES, events=events, triggers=triggers)
         return events, triggers, int(status), int(stop)
 

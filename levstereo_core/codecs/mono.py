@@ -5,8 +5,10 @@ Word layout (``event_encodings_spec.md`` §2): bits 0–31 ``dt`` (ns, unsigned)
 
 Decoder (:class:`MonoDecoder`, made by ``make_decoder("mono", width, height)``):
 
-* stateless per word, so the kernel runs in parallel over fixed-size chunks (count pass, prefix sum, fill
-  pass); ``decode_packets`` decodes many packets in one kernel call (no per-packet Python overhead);
+* stateless per word: one branch-free single-threaded pass (every word is written, the output index only
+  advances for in-range events). A ``prange`` version over chunks was measured slower on the 2-core target
+  machine — the pass is memory-bound and the worker threads wait for the scheduler when other processes load
+  the cores — so the kernel is serial. ``decode_packets`` decodes many packets into one preallocated output;
 * **out-of-range events are dropped and counted** (``stats.out_of_range``). Upstream emits every word
   without a geometry check; this core's ``Events`` contract requires coordinates inside the sensor;
 * a trailing partial word (payload length not a multiple of 8, which upstream reads past) is ignored and
@@ -25,15 +27,14 @@ per-packet time span below 2**32 ns (≈ 4.29 s); otherwise :class:`EncodeError`
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from levstereo_core.codecs.base import (
     N_COUNTERS, C_EVENTS, C_OUT_OF_RANGE, C_TRAILING, DecodeUntilResult, DecoderStats, EncodeError,
-    EncodedPacket, MalformedPayloadError, Triggers, add_counters, as_byte_array, concat_words, word_view,
+    EncodedPacket, MalformedPayloadError, Triggers, add_counters, as_byte_array, word_view,
 )
 from levstereo_core.events import Events
-from levstereo_core.jit import kernel, parallel_kernel
+from levstereo_core.jit import kernel
 
 ENCODING = "mono"
 WORD_BYTES = 8
@@ -46,62 +47,37 @@ _SHIFT_Y = np.uint64(48)
 _SHIFT_P = np.uint64(63)
 _ONE = np.uint64(1)
 
-_CHUNK_WORDS = 1 << 16  # parallel work unit; large enough to amortise the thread hand-off
 
 
 # ---------------------------------------------------------------------------------------------- kernels
-@parallel_kernel
-def _count_inside(words, width, height, chunk):
-    """Per-chunk number of words whose (x, y) lies inside the sensor."""
-    n = words.shape[0]
-    n_chunks = (n + chunk - 1) // chunk
-    counts = np.zeros(n_chunks, dtype=np.int64)
-    w16 = np.uint64(width)
-    h16 = np.uint64(height)
-    for c in numba.prange(n_chunks):
-        lo = c * chunk
-        hi = min(lo + chunk, n)
-        k = 0
-        for i in range(lo, hi):
-            v = words[i]
-            if ((v >> _SHIFT_X) & _U16_MASK) < w16 and ((v >> _SHIFT_Y) & _U15_MASK) < h16:
-                k += 1
-        counts[c] = k
-    return counts
+@kernel
+def _fill_range(words, lo, hi, starts, time_bases, pk, width, height, o, out_x, out_y, out_t, out_p):
+    """Decode words ``lo..hi`` (packet ``pk`` holds word ``lo``) into the output from index ``o`` on.
 
-
-@parallel_kernel
-def _fill(words, starts, time_bases, width, height, chunk, offsets, out_x, out_y, out_t, out_p):
-    """Decode every inside word into the output; chunk ``c`` writes from ``offsets[c]`` on."""
-    n = words.shape[0]
-    n_chunks = offsets.shape[0]
+    Out-of-range words are skipped; returns the output index after the last written event.
+    """
     w16 = np.uint64(width)
     h16 = np.uint64(height)
     n_packets = time_bases.shape[0]
-    for c in numba.prange(n_chunks):
-        lo = c * chunk
-        hi = min(lo + chunk, n)
-        # packet of word ``lo``: the last packet whose start is <= lo (skipping empty packets)
-        pk = np.searchsorted(starts, lo, side="right") - 1
-        while pk < n_packets - 1 and starts[pk + 1] <= lo:
+    while pk < n_packets - 1 and starts[pk + 1] <= lo:  # skip empty packets
+        pk += 1
+    next_start = starts[pk + 1]
+    base = time_bases[pk]
+    for i in range(lo, hi):
+        while i >= next_start:
             pk += 1
-        next_start = starts[pk + 1]
-        base = time_bases[pk]
-        o = offsets[c]
-        for i in range(lo, hi):
-            while i >= next_start:
-                pk += 1
-                next_start = starts[pk + 1]
-                base = time_bases[pk]
-            v = words[i]
-            x = (v >> _SHIFT_X) & _U16_MASK
-            y = (v >> _SHIFT_Y) & _U15_MASK
-            if x < w16 and y < h16:
-                out_x[o] = np.uint16(x)
-                out_y[o] = np.uint16(y)
-                out_t[o] = np.int64(base + (v & _U32_MASK))
-                out_p[o] = np.int8(v >> _SHIFT_P)
-                o += 1
+            next_start = starts[pk + 1]
+            base = time_bases[pk]
+        v = words[i]
+        x = (v >> _SHIFT_X) & _U16_MASK
+        y = (v >> _SHIFT_Y) & _U15_MASK
+        out_x[o] = np.uint16(x)
+        out_y[o] = np.uint16(y)
+        out_t[o] = np.int64(base + (v & _U32_MASK))
+        out_p[o] = np.int8(v >> _SHIFT_P)
+        # branch-free compaction: an out-of-range event is overwritten by the next one
+        o += np.int64((x < w16) & (y < h16))
+    return o
 
 
 @kernel
@@ -129,20 +105,18 @@ def _decode_until(words, time_base, limit, width, height, out_x, out_y, out_t, o
 
 
 def _decode_words(words: np.ndarray, starts: np.ndarray, time_bases: np.ndarray, width: int, height: int):
+    """Decode concatenated packets; returns (events, number of out-of-range words dropped)."""
     n = words.shape[0]
     if n == 0:
         return Events.empty(), 0
-    counts = _count_inside(words, width, height, _CHUNK_WORDS)
-    offsets = np.zeros(counts.shape[0], dtype=np.int64)
-    np.cumsum(counts[:-1], out=offsets[1:])
-    total = int(counts.sum())
-    out_x = np.empty(total, np.uint16)
-    out_y = np.empty(total, np.uint16)
-    out_t = np.empty(total, np.int64)
-    out_p = np.empty(total, np.int8)
-    if total:
-        _fill(words, starts, time_bases, width, height, _CHUNK_WORDS, offsets, out_x, out_y, out_t, out_p)
-    return Events(x=out_x, y=out_y, t=out_t, p=out_p), n - total
+    out_x = np.empty(n, np.uint16)
+    out_y = np.empty(n, np.uint16)
+    out_t = np.empty(n, np.int64)
+    out_p = np.empty(n, np.int8)
+    total = int(_fill_range(words, 0, n, starts, time_bases, 0, width, height, 0, out_x, out_y, out_t, out_p))
+    if total < n // 2:  # mostly dropped: do not pin the large buffers behind small views
+        out_x, out_y, out_t, out_p = (a[:total].copy() for a in (out_x, out_y, out_t, out_p))
+    return Events(x=out_x[:total], y=out_y[:total], t=out_t[:total], p=out_p[:total]), n - total
 
 
 def _as_time_base(time_base) -> np.uint64:
@@ -201,18 +175,31 @@ class MonoDecoder:
         return self.decode(payload, time_base), Triggers.empty()
 
     def decode_packets(self, payloads, time_bases) -> Events:
-        """Decode a sequence of packets in one kernel call; equal to concatenating ``decode`` of each."""
-        payloads = list(payloads)
-        bases = np.array([_as_time_base(tb) for tb in time_bases], dtype=np.uint64)
-        if bases.shape[0] != len(payloads):
-            raise ValueError(f"{len(payloads)} payloads but {bases.shape[0]} time bases")
-        if self.strict:
-            for p in payloads:
-                self._check_length(as_byte_array(p))
-        words, starts, trailing = concat_words(payloads, WORD_BYTES, np.uint64)
-        events, dropped = _decode_words(words, starts, bases, self.width, self.height)
-        n_bytes = int(starts[-1]) * WORD_BYTES + int(trailing.sum())
-        self._account(len(payloads), n_bytes, len(events), dropped, int(trailing.sum()))
+        """Decode a sequence of packets into one batch; equal to concatenating ``decode`` of each.
+
+        The packets are decoded one after the other into a single preallocated output (no concatenation
+        of the payloads, no per-packet output arrays).
+        """
+        arrays = [as_byte_array(p) for p in payloads]
+        bases = [_as_time_base(tb) for tb in time_bases]
+        if len(bases) != len(arrays):
+            raise ValueError(f"{len(arrays)} payloads but {len(bases)} time bases")
+        trailing = [self._check_length(a) for a in arrays]  # raises first when strict
+        words = [word_view(a, WORD_BYTES, np.uint64) for a in arrays]
+        total = sum(w.shape[0] for w in words)
+        out = (np.empty(total, np.uint16), np.empty(total, np.uint16), np.empty(total, np.int64),
+               np.empty(total, np.int8))
+        o = 0
+        starts = np.array([0, 0], dtype=np.int64)
+        for w, tb in zip(words, bases):
+            if w.shape[0]:
+                starts[1] = w.shape[0]
+                o = _fill_range(w, 0, w.shape[0], starts, np.array([tb]), 0, self.width, self.height, o, *out)
+        o = int(o)
+        if o < total // 2:
+            out = tuple(a[:o].copy() for a in out)
+        events = Events(x=out[0][:o], y=out[1][:o], t=out[2][:o], p=out[3][:o])
+        self._account(len(arrays), sum(a.shape[0] for a in arrays), o, total - o, sum(trailing))
         return events
 
     def decode_packets_with_triggers(self, payloads, time_bases) -> tuple[Events, Triggers]:
@@ -228,7 +215,6 @@ class MonoDecoder:
             # treats the payload as finished instead.
             self._resume = 0
             self.stats.packets += 1
-            self.stats.bytes += size
             return DecodeUntilResult(Events.empty(), Triggers.empty(), False, None, 0, 0)
         trailing = self._check_length(data, start)
         words = word_view(data[start:], WORD_BYTES, np.uint64)
@@ -246,7 +232,7 @@ class MonoDecoder:
             counters[C_TRAILING] += trailing
         counters[C_EVENTS] += n_out
         self.stats.packets += 1
-        self.stats.bytes += size
+        self.stats.bytes += size - start
         add_counters(self.stats, counters)
         self._resume = start + consumed
         reached = self._resume < size
