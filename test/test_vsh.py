@@ -1,0 +1,219 @@
+"""Virtual Stack Hallucination: identical patches at corresponding pixels, the blending/splatting formulas,
+occlusion handling, the fixed official bugs, value ranges, determinism, and a slow reference (spec §4)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from levstereo_core.geometry import HintMap, hint_points
+from levstereo_core.hallucination import VSHConfig, value_range, vsh
+from levstereo_core.hallucination.vsh import VSHError
+from levstereo_core.occlusion import visible_hints
+
+C, H, W = 3, 24, 48
+PLAIN = VSHConfig(alpha=1.0, splatting=False, mask_occlusions=False)
+
+
+def _stacks_with_range(lo=-1.0, hi=1.0):
+    left = np.zeros((C, H, W), np.float32)
+    right = np.zeros((C, H, W), np.float32)
+    left[0, 0, 0], right[1, H - 1, W - 1] = lo, hi  # fixes min/max far from the hints
+    return left, right
+
+
+def _hints(*points):
+    d = np.zeros((H, W), np.float32)
+    for x, y, v in points:
+        d[y, x] = v
+    return d
+
+
+def test_identical_patches_at_corresponding_pixels(rng):
+    left, right = _stacks_with_range()
+    out_l, out_r = vsh(left, right, _hints((20, 10, 6.4)), config=PLAIN, rng=rng)
+    for c in range(C):
+        patch_l = out_l[c, 9:12, 19:22]
+        patch_r = out_r[c, 9:12, 13:16]  # x − round(6.4) = 14
+        np.testing.assert_array_equal(patch_l, patch_r)
+        assert (patch_l == patch_l[0, 0]).all()  # uniform patch: one value per channel
+        assert -1.0 <= patch_l[0, 0] < 1.0
+    assert len({float(out_l[c, 10, 20]) for c in range(C)}) == C  # independent values per channel
+    # nothing else changed
+    changed_l = np.argwhere(out_l != left)
+    assert {(int(y), int(x)) for _, y, x in changed_l} <= {(y, x) for y in range(9, 12) for x in range(19, 22)}
+    assert not left.any() or left[0, 0, 0] == -1.0  # input not modified
+    assert out_l.dtype == np.float32 and out_l.shape == left.shape
+
+
+def test_non_uniform_patch_values_differ_per_pixel(rng):
+    left, right = _stacks_with_range()
+    cfg = VSHConfig(alpha=1.0, splatting=False, mask_occlusions=False, uniform_patch=False)
+    out_l, out_r = vsh(left, right, _hints((20, 10, 6.0)), config=cfg, rng=rng)
+    np.testing.assert_array_equal(out_l[:, 9:12, 19:22], out_r[:, 9:12, 13:16])
+    assert len(np.unique(out_l[0, 9:12, 19:22])) == 9
+
+
+def _values_from_alpha_one(left, right, hints, cfg, seed):
+    """The random value written at each hint centre, read back from a run with α = 1 (same draws)."""
+    one = VSHConfig(**{**cfg.__dict__, "alpha": 1.0, "splatting": False, "mask_occlusions": False})
+    out_l, _ = vsh(left, right, hints, config=one, rng=np.random.default_rng(seed))
+    return out_l
+
+
+def test_blending_formula_without_and_with_splatting(rng):
+    left = rng.uniform(-2, 2, (C, H, W)).astype(np.float32)
+    right = rng.uniform(-2, 2, (C, H, W)).astype(np.float32)
+    hints = _hints((30, 12, 7.25))
+    r = _values_from_alpha_one(left, right, hints, VSHConfig(), seed=5)[:, 12, 30].astype(np.float64)
+    a = 0.5
+    # no splatting: L ← αr + (1−α)L, R[x − round(d)] ← αr + (1−α)R
+    cfg = VSHConfig(splatting=False, mask_occlusions=False)
+    out_l, out_r = vsh(left, right, hints, config=cfg, rng=np.random.default_rng(5))
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            y, x = 12 + dy, 30 + dx
+            np.testing.assert_allclose(out_l[:, y, x], a * r + (1 - a) * left[:, y, x], rtol=1e-6)
+            np.testing.assert_allclose(out_r[:, y, x - 7], a * r + (1 - a) * right[:, y, x - 7], rtol=1e-6)
+    # splatting, f = 0.25: floor column x − 7 gets R + α(1−f)(r − R), ceil column x − 8 gets R + αf(r − R)
+    # (sequential: patch pixel dx writes columns x+dx−7 and x+dx−8, so interior columns get both writes)
+    cfg = VSHConfig(mask_occlusions=False)
+    out_l, out_r = vsh(left, right, hints, config=cfg, rng=np.random.default_rng(5))
+    f = 0.25
+    for c in range(C):
+        y = 12
+        expected = right[c, y].astype(np.float64).copy()
+        for dx in (-1, 0, 1):
+            c0, c1 = 30 + dx - 7, 30 + dx - 8
+            expected[c0] = np.float32((a * r[c] + (1 - a) * expected[c0]) * (1 - f) + expected[c0] * f)
+            expected[c1] = np.float32((a * r[c] + (1 - a) * expected[c1]) * f + expected[c1] * (1 - f))
+        np.testing.assert_allclose(out_r[c, y], expected, rtol=1e-6)
+        np.testing.assert_allclose(out_l[c, y, 29:32], a * r[c] + (1 - a) * left[c, y, 29:32], rtol=1e-6)
+
+
+def test_occluded_hint_copies_right_content_into_left(rng):
+    left = rng.uniform(0, 1, (C, H, W)).astype(np.float32)
+    right = rng.uniform(0, 1, (C, H, W)).astype(np.float32)
+    # foreground at x = 30 (d = 20 → x_r = 10); background at x = 18 (d = 4 → x_r = 14), close to it → occluded
+    hints = _hints((30, 12, 20.0), (18, 12, 4.0))
+    xs, ys, ds = hint_points(hints)
+    assert visible_hints(xs, ys, ds, H, W).tolist() == [False, True]  # row-major: (18,12) first
+    cfg = VSHConfig(splatting=False, patch_size=1)
+    out_l, out_r = vsh(left, right, hints, config=cfg, rng=rng)
+    # background: right unchanged at its match, left = ½ R[14] + ½ L
+    np.testing.assert_allclose(out_l[:, 12, 18], 0.5 * right[:, 12, 14] + 0.5 * left[:, 12, 18], rtol=1e-6)
+    assert (out_r[:, 12, 14] == right[:, 12, 14]).all()
+    # foreground written in both views
+    assert (out_r[:, 12, 10] != right[:, 12, 10]).all()
+
+
+def test_known_left_side_occlusion_writes_left_only_and_official_bugs_fixed(rng):
+    left, right = _stacks_with_range()
+    right[:, :, W - 1] = 0.25  # the last column: the official code could write/read it through column −1
+    # x = 1, d = 1.6: round → 2, so x − round(d) + dx = −2, −1, 0; floor column 0, ceil column −1
+    hints = _hints((1, 10, 1.6))
+    out_l, out_r = vsh(left, right, hints, config=VSHConfig(alpha=1.0, splatting=False, mask_occlusions=False),
+                       rng=rng)
+    v = out_l[0, 10, 1]
+    assert (out_l[0, 9:12, 0:3] == v).all()  # all three left columns written (two of them left-only)
+    assert (out_r[:, :, W - 1] == 0.25).all()  # fix: no write at column −1 (= W − 1 in numba)
+    np.testing.assert_array_equal(out_r[0, 9:12, 0], [v, v, v])  # x − 2 + 2 = 0 is inside
+    # occluded + splatting reading the ceil column −1: uses the in-image neighbour only
+    hints = _hints((1, 10, 1.6), (4, 10, 3.9))  # second hint: foreground-ish neighbour in the right view
+    out_l, out_r = vsh(left, right, hints, config=VSHConfig(), rng=rng)
+    assert (out_r[:, :, W - 1] == 0.25).all()
+    assert np.isfinite(out_l).all()
+
+
+def test_value_range_rules():
+    left = np.zeros((2, 8, 8), np.float32)
+    right = np.zeros((2, 8, 8), np.float32)
+    left[0, :4] = np.linspace(1, 100, 32).reshape(4, 8)
+    right[1, 4:] = np.linspace(-50, 10, 32).reshape(4, 8)
+    assert value_range(left, right) == (-50.0, 100.0)
+    lo, hi = value_range(left, right, VSHConfig(range_rule="percentile"))
+    nz_l, nz_r = left[left != 0], right[right != 0]
+    assert lo == pytest.approx(min(np.percentile(nz_l, 5), np.percentile(nz_r, 5)))
+    assert hi == pytest.approx(max(np.percentile(nz_l, 95), np.percentile(nz_r, 95)))
+    # one view empty: the other decides; both empty: min/max of the stacks (no crash)
+    assert value_range(left, np.zeros_like(right), VSHConfig(range_rule="percentile")) == pytest.approx(
+        (np.percentile(nz_l, 5), np.percentile(nz_l, 95)))
+    z = np.zeros((2, 8, 8), np.float32)
+    assert value_range(z, z, VSHConfig(range_rule="percentile")) == (0.0, 0.0)
+    out_l, out_r = vsh(z, z, np.full((8, 8), 2.0, np.float32), config=VSHConfig(range_rule="percentile"))
+    assert not out_l.any() and not out_r.any()
+    assert value_range(z, z, VSHConfig(fixed_range=(-1.0, 1.0))) == (-1.0, 1.0)
+
+
+def test_deterministic_and_hintmap_and_2d(rng):
+    left = rng.uniform(0, 1, (C, H, W)).astype(np.float32)
+    right = rng.uniform(0, 1, (C, H, W)).astype(np.float32)
+    hints = np.where(rng.random((H, W)) < 0.1, rng.uniform(1, 20, (H, W)), 0).astype(np.float32)
+    a = vsh(left, right, hints, rng=np.random.default_rng(3))
+    b = vsh(left, right, HintMap(hints, t_z=0), rng=np.random.default_rng(3))
+    c = vsh(left, right, hints, rng=np.random.default_rng(4))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert not np.array_equal(a[0], c[0])
+    l2, r2 = vsh(left[0], right[0], hints, rng=np.random.default_rng(3))
+    assert l2.shape == (H, W)
+    with pytest.raises(VSHError, match="do not match"):
+        vsh(left, right, hints[:, :-1])
+    with pytest.raises(VSHError, match="differ"):
+        vsh(left, right[:2], hints)
+
+
+def _reference_vsh(left, right, hints, cfg, seed):
+    """Spec §4.3 written out in Python (with the documented fixes), drawing values as the implementation."""
+    L, R = left.astype(np.float32).copy(), right.astype(np.float32).copy()
+    lo, hi = value_range(L, R, cfg)
+    xs, ys, ds = hint_points(hints)
+    occ = ~visible_hints(xs, ys, ds, H, W) if cfg.mask_occlusions else np.zeros(len(xs), bool)
+    n = (cfg.patch_size - 1) // 2
+    vals = np.random.default_rng(seed).random((len(xs), C, 1 if cfg.uniform_patch else cfg.patch_size ** 2))
+    vals = vals * (hi - lo) + lo
+    a = cfg.alpha  # arithmetic in float64, stored as float32, as the numba kernels (and the official code) do
+    for i, (x, y, dv) in enumerate(zip(xs.tolist(), ys.tolist(), ds.astype(np.float64).tolist())):
+        d, d0, d1 = int(np.rint(dv)), int(np.floor(dv)), int(np.ceil(dv))
+        f = dv - d0
+        for j in range(C):
+            for dy in range(-n, n + 1):
+                for dx in range(-n, n + 1):
+                    ly, lx = y + dy, x + dx
+                    if not (0 <= ly < H and 0 <= lx < W):
+                        continue
+                    r = vals[i, j, 0 if cfg.uniform_patch else (dy + n) * cfg.patch_size + dx + n]
+                    c0, c1, cr = x - d0 + dx, x - d1 + dx, x - d + dx
+                    main = c0 if cfg.splatting else cr
+                    if not 0 <= main < W:
+                        L[j, ly, lx] = r * a + float(L[j, ly, lx]) * (1 - a)
+                    elif not occ[i]:
+                        L[j, ly, lx] = r * a + float(L[j, ly, lx]) * (1 - a)
+                        if cfg.splatting:
+                            o = float(R[j, ly, c0])
+                            R[j, ly, c0] = (r * a + o * (1 - a)) * (1 - f) + o * f
+                            if 0 <= c1 < W:
+                                o = float(R[j, ly, c1])
+                                R[j, ly, c1] = (r * a + o * (1 - a)) * f + o * (1 - f)
+                        else:
+                            R[j, ly, cr] = r * a + float(R[j, ly, cr]) * (1 - a)
+                    else:
+                        if cfg.splatting:
+                            r0 = float(R[j, ly, c0])
+                            r1 = float(R[j, ly, c1]) if 0 <= c1 < W else r0
+                            m = r0 * (1 - f) + r1 * f
+                        else:
+                            m = float(R[j, ly, cr])
+                        L[j, ly, lx] = m * a + float(L[j, ly, lx]) * (1 - a)
+    return L, R
+
+
+@pytest.mark.parametrize("cfg", [VSHConfig(), VSHConfig(splatting=False), VSHConfig(uniform_patch=False),
+                                 VSHConfig(mask_occlusions=False, alpha=0.3), VSHConfig(patch_size=5)])
+def test_matches_reference_on_random_scenes(rng, cfg):
+    left = rng.uniform(-1, 1, (C, H, W)).astype(np.float32)
+    right = rng.uniform(-1, 1, (C, H, W)).astype(np.float32)
+    hints = np.where(rng.random((H, W)) < 0.15, rng.uniform(0.3, 30, (H, W)), 0).astype(np.float32)
+    ref_l, ref_r = _reference_vsh(left, right, hints, cfg, seed=11)
+    out_l, out_r = vsh(left, right, hints, config=cfg, rng=np.random.default_rng(11))
+    np.testing.assert_array_equal(out_l, ref_l)
+    np.testing.assert_array_equal(out_r, ref_r)
