@@ -27,6 +27,7 @@ from ..events import Events
 from .errors import DatasetFormatError, first_existing, h5_dataset, open_h5, read_slice, require_file
 from .eventfile import DSEC_EVENTS_LAYOUT, NS_PER_US, MsIndexedEvents
 from ..geometry import HintMap, disparity_to_points
+from ..pointcloud import PointCloudError, read_fields
 from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
 from .rectify import rectified_coordinates, rectify_events
 
@@ -225,39 +226,6 @@ def calibration_from_files(cam_to_cam_path: Path, cam_to_lidar_path: Path | None
 
 
 # ---------------------------------------------------------------------------------------------- LiDAR bag
-_PF_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
-
-
-def decode_pointcloud2_fields(msg, names: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """The named fields of a ``sensor_msgs/PointCloud2`` (any layout / point step / endianness) as 1-D arrays.
-
-    Only ``x``, ``y``, ``z`` are required; other absent fields are left out of the result.
-    """
-    fields = {f.name: f for f in msg.fields}
-    missing = [n for n in ("x", "y", "z") if n not in fields]
-    if missing:
-        raise ValueError(f"PointCloud2 has no field(s) {missing} (fields: {sorted(fields)})")
-    n = int(msg.width) * int(msg.height)
-    step = int(msg.point_step)
-    data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data.tobytes(), np.uint8)
-    if n and (step <= 0 or data.size < n * step):
-        raise ValueError(f"PointCloud2 data has {data.size} bytes, fewer than {n} points x {step}")
-    order = ">" if msg.is_bigendian else "<"
-    out = {}
-    for name in names:
-        f = fields.get(name)
-        if f is None:
-            continue
-        if f.datatype not in _PF_DTYPES:
-            raise ValueError(f"PointCloud2 field {name!r} has unknown datatype {f.datatype}")
-        dt = np.dtype(order + _PF_DTYPES[f.datatype])
-        if f.offset + dt.itemsize > step:
-            raise ValueError(f"PointCloud2 field {name!r} at offset {f.offset} does not fit in point_step {step}")
-        view = np.ndarray(shape=(n,), dtype=dt, buffer=data, offset=int(f.offset), strides=(step,))
-        out[name] = view.astype(dt.newbyteorder("="))
-    return out
-
-
 def read_velodyne_bag(bag_path: Path, topic: str = VELODYNE_TOPIC) -> Iterator[LidarScan]:
     """Sweeps of the raw DSEC LiDAR ROS 1 bag, in the LiDAR frame, stamped on the DSEC event clock.
 
@@ -285,8 +253,12 @@ def read_velodyne_bag(bag_path: Path, topic: str = VELODYNE_TOPIC) -> Iterator[L
             for conn, _ts, raw in reader.messages(connections=conns):
                 msg = store.deserialize_ros1(raw, conn.msgtype)
                 try:
-                    f = decode_pointcloud2_fields(msg, ("x", "y", "z", "intensity", "ring", "time"))
-                except ValueError as exc:
+                    f = read_fields(msg.fields, msg.data, point_step=msg.point_step, row_step=msg.row_step,
+                                    height=msg.height, width=msg.width, is_bigendian=bool(msg.is_bigendian))
+                    for name in ("x", "y", "z"):
+                        if name not in f:
+                            raise PointCloudError(f"PointCloud2 has no {name!r} field (fields: {sorted(f)})")
+                except PointCloudError as exc:
                     raise DatasetFormatError(bag_path, topic, str(exc)) from None
                 stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
                 n = f["x"].size

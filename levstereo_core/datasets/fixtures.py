@@ -387,11 +387,11 @@ def write_velodyne_bag(path: Path, scans: list) -> Path:
     Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
     PointField, PointCloud2 = T["sensor_msgs/msg/PointField"], T["sensor_msgs/msg/PointCloud2"]
     Imu, Quat, Vec3 = T["sensor_msgs/msg/Imu"], T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Vector3"]
-    point = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"),
-                      ("time", "<f4")])
-    assert point.itemsize == 22
-    fields = [PointField(name=n, offset=o, datatype=dt, count=1) for n, o, dt in
-              (("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7))]
+    from ..pointcloud import make_pointcloud_fields, pack_points
+
+    layout_fields, point_step = make_pointcloud_fields("velodyne")
+    assert point_step == 22
+    fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count) for f in layout_fields]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
@@ -400,13 +400,11 @@ def write_velodyne_bag(path: Path, scans: list) -> Path:
         c_pts = w.add_connection("/velodyne_points", PointCloud2.__msgtype__, typestore=store)
         c_imu = w.add_connection("/imu/data", Imu.__msgtype__, typestore=store)
         for seq_no, (stamp_ns, xyz, intensity, ring, time) in enumerate(scans):
-            rec = np.zeros(xyz.shape[0], point)
-            rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-            rec["intensity"], rec["ring"], rec["time"] = intensity, ring, time
+            cloud = pack_points(xyz, intensity=intensity, ring=ring, time=time, layout="velodyne")
             stamp = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
             msg = PointCloud2(header=Header(seq=seq_no, stamp=stamp, frame_id="velodyne"), height=1,
                               width=xyz.shape[0], fields=fields, is_bigendian=False, point_step=22,
-                              row_step=22 * xyz.shape[0], data=np.frombuffer(rec.tobytes(), np.uint8),
+                              row_step=22 * xyz.shape[0], data=np.frombuffer(cloud.data, np.uint8),
                               is_dense=True)
             w.write(c_pts, stamp_ns, store.serialize_ros1(msg, PointCloud2.__msgtype__))
             imu = Imu(header=Header(seq=seq_no, stamp=stamp, frame_id="imu"),
