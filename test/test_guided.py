@@ -45,7 +45,8 @@ def test_scaled_volume_uses_hint_over_s_and_sigma_c_over_s():
     sigma = 0.1  # c / s
     np.testing.assert_allclose(w[:, 0, 0], 10 * np.exp(-((np.arange(5) - 2.0) ** 2) / (2 * sigma ** 2)), rtol=1e-5,
                                atol=1e-30)  # float32 underflows e^−200 to 0
-    np.testing.assert_allclose(w[:, 1, 1], 10 * np.exp(-((np.arange(5) - 2.5) ** 2) / (2 * sigma ** 2)), rtol=1e-5)
+    np.testing.assert_allclose(w[:, 1, 1], 10 * np.exp(-((np.arange(5) - 2.5) ** 2) / (2 * sigma ** 2)), rtol=1e-5,
+                               atol=1e-30)
     np.testing.assert_array_equal(w[:, 0, 1], np.ones(5))
 
 
