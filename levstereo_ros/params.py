@@ -65,8 +65,12 @@ def describe(description: str, choices: tuple | None, default: Any) -> str:
     return text
 
 
+def _name(prefix: str, field: str) -> str:
+    return f"{prefix}.{field}" if prefix else field
+
+
 def declare_config(node, prefix: str, config_type: type, overrides: dict[str, Any] | None = None) -> None:
-    """Declare one read-only parameter ``<prefix>.<field>`` per field of ``config_type``.
+    """Declare one read-only parameter ``<prefix>.<field>`` (``<field>`` for an empty prefix) per field.
 
     ``overrides`` replaces dataclass defaults where a node needs a different default (rarely; documented by the
     node). Empty arrays and ``None`` defaults are declared by type only, without a value.
@@ -76,7 +80,7 @@ def declare_config(node, prefix: str, config_type: type, overrides: dict[str, An
         default = overrides.get(name, default)
         ros_type = ros_type_of(typ)
         descriptor = ParameterDescriptor(
-            name=f"{prefix}.{name}",
+            name=_name(prefix, name),
             type=ros_type.value,
             description=describe(description, choices, default),
             additional_constraints=f"one of: {', '.join(map(str, choices))}" if choices else "",
@@ -84,13 +88,13 @@ def declare_config(node, prefix: str, config_type: type, overrides: dict[str, An
         )
         value = _ros_value(default)
         if value is None or (isinstance(value, list) and not value):
-            node.declare_parameter(f"{prefix}.{name}", ros_type, descriptor)
+            node.declare_parameter(_name(prefix, name), ros_type, descriptor)
         else:
             if ros_type == Parameter.Type.DOUBLE and isinstance(value, int) and not isinstance(value, bool):
                 value = float(value)
             if ros_type == Parameter.Type.DOUBLE_ARRAY:
                 value = [float(v) for v in value]
-            node.declare_parameter(f"{prefix}.{name}", value, descriptor)
+            node.declare_parameter(_name(prefix, name), value, descriptor)
 
 
 def read_config(node, prefix: str, config_type: type, overrides: dict[str, Any] | None = None):
@@ -102,7 +106,7 @@ def read_config(node, prefix: str, config_type: type, overrides: dict[str, Any] 
     values: dict[str, Any] = {}
     for name, typ, default, _description, _choices in field_specs(config_type):
         try:
-            value = node.get_parameter(f"{prefix}.{name}").value
+            value = node.get_parameter(_name(prefix, name)).value
         except ParameterUninitializedException:
             value = overrides.get(name, default)
         if value is None:
@@ -113,7 +117,7 @@ def read_config(node, prefix: str, config_type: type, overrides: dict[str, Any] 
     try:
         return from_mapping(config_type, values)
     except (ConfigError, TypeError, ValueError) as exc:
-        raise ConfigError(f"parameter {prefix}.*: {exc}") from exc
+        raise ConfigError(f"parameter {_name(prefix, '*')}: {exc}") from exc
 
 
 def declare_and_read(node, prefix: str, config_type: type, overrides: dict[str, Any] | None = None):
@@ -130,7 +134,7 @@ def config_defaults(sections: Iterable[tuple[str, type]], overrides: dict[str, d
     for prefix, config_type in sections:
         own = overrides.get(prefix, {})
         for name, _typ, default, _d, _c in field_specs(config_type):
-            out[f"{prefix}.{name}"] = _ros_value(own.get(name, default))
+            out[_name(prefix, name)] = _ros_value(own.get(name, default))
     return out
 
 
@@ -141,15 +145,15 @@ def parameter_file_text(node_name: str, sections: Iterable[tuple[str, type]], *,
     lines = [f"# {line}".rstrip() for line in header.strip().splitlines()] if header else []
     lines += [f"{node_name}:", "  ros__parameters:"]
     for prefix, config_type in sections:
-        lines.append(f"    # --- {prefix}.*: {config_type.__module__}.{config_type.__name__}")
+        lines.append(f"    # --- {_name(prefix, '*')}: {config_type.__module__}.{config_type.__name__}")
         own = overrides.get(prefix, {})
         for name, _typ, default, description, choices in field_specs(config_type):
             value = _ros_value(own.get(name, default))
             lines.append(f"    # {describe(description, choices, value)}")
             if value is None:
-                lines.append(f"    # {prefix}.{name}: (unset)")
+                lines.append(f"    # {_name(prefix, name)}: (unset)")
                 continue
-            lines.append(f"    {prefix}.{name}: {yaml_scalar(value)}")
+            lines.append(f"    {_name(prefix, name)}: {yaml_scalar(value)}")
     return "\n".join(lines) + "\n"
 
 

@@ -194,6 +194,26 @@ class Peer:
         self.node.create_subscription(msg_type, topic, cb, qos)
         return box
 
+    def repeat(self, publisher, make_msg, period_s: float = 0.1):
+        """Publish ``make_msg()`` every ``period_s`` (as drivers do with camera infos); returns the timer."""
+        return self.node.create_timer(period_s, lambda: publisher.publish(make_msg()))
+
+    def publish_until(self, publisher, msg, predicate, timeout: float = 30.0, period_s: float = 0.2,
+                      what: str = "a reply"):
+        """Publish ``msg`` every ``period_s`` until ``predicate()`` holds: a handshake that also covers the moment
+        when the publisher already sees the subscriber but the subscriber does not yet know the publisher (a
+        best-effort reader drops samples of writers it has not matched)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            publisher.publish(msg)
+            t_next = time.monotonic() + period_s
+            while time.monotonic() < t_next:
+                value = predicate()
+                if value:
+                    return value
+                time.sleep(0.01)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
     def wait_for(self, predicate, timeout: float = 30.0, what: str = "condition", interval: float = 0.02):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
