@@ -1,0 +1,581 @@
+"""numba kernels of the classical matcher: stack quantisation, matching cost, semi-global aggregation, selection.
+
+Data layout (all C-contiguous):
+
+* quantised left stack ``q_left`` (H, C, W) uint8; quantised right stack stored *mirrored in x and padded*,
+  ``q_right_mirror`` (H, C, W + D) uint8 with ``q_right_mirror[y, c, W−1−x] = q_right[y, c, x]``, so that the right
+  pixels ``x − d`` seen by the candidates ``d = 0 … D−1`` of a left pixel ``x`` are one contiguous, increasing
+  slice ``[W−1−x, W−1−x+D)`` — the inner loops over ``d`` then vectorise;
+* cost volume ``cost`` (H, W, D) uint8 (0 = perfect match, 255 = worst);
+* aggregated cost ``total`` (H, W, D) uint16, the sum over all paths.
+
+Aggregation runs as two independent sweeps (the two numba threads): the *forward* sweep goes top→bottom and
+carries the paths left→right, top→bottom and the two top diagonals; the *backward* sweep goes bottom→top with the
+mirrored paths. Each sweep first covers its own half of the image (writing ``total``), then the other half
+(adding to what the other sweep wrote), so every element of ``total`` is written once and updated once, and the
+work splits evenly over two threads with no locking. Path costs are uint16: they stay below
+``255 + P2`` because the previous minimum is subtracted at every step (Hirschmüller 2008).
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from levstereo_core.jit import kernel, parallel_kernel
+
+SENTINEL = np.uint16(0x3FFF)
+"""Path cost outside the disparity range (the d−1 / d+1 neighbours of the first/last candidate): never minimal."""
+
+
+# ----------------------------------------------------------------------------------------------- quantisation
+@kernel
+def _count_nonfinite(v):
+    n = 0
+    for x in range(v.shape[0]):
+        if not np.isfinite(v[x]):
+            n += 1
+    return n
+
+
+@parallel_kernel
+def channel_statistics(left, right):
+    """Joint (both views) mean and standard deviation of each channel, and the number of non-finite values.
+
+    Args: left, right (C, H, W) float32. Returns (mean (C,) float64, std (C,) float64, nonfinite int64);
+    mean and std are meaningless when ``nonfinite > 0``.
+    """
+    C, H, W = left.shape
+    n_tasks = 2 * C * H
+    s1 = np.zeros(n_tasks, np.float64)
+    s2 = np.zeros(n_tasks, np.float64)
+    bad = np.zeros(n_tasks, np.int64)
+    for task in numba.prange(n_tasks):
+        view = task // (C * H)
+        c = (task // H) % C
+        y = task % H
+        v = left[c, y] if view == 0 else right[c, y]
+        a = np.float32(0.0)  # float32 row sums vectorise; rows are short enough for their precision
+        b = np.float32(0.0)
+        for x in range(W):
+            a += v[x]
+            b += v[x] * v[x]
+        if np.isfinite(a) and np.isfinite(b):
+            s1[task] = a
+            s2[task] = b
+        else:  # a non-finite value (or a float32 overflow): count precisely, sum in float64
+            bad[task] = _count_nonfinite(v)
+            aa = 0.0
+            bb = 0.0
+            for x in range(W):
+                if np.isfinite(v[x]):
+                    aa += np.float64(v[x])
+                    bb += np.float64(v[x]) * np.float64(v[x])
+            s1[task] = aa
+            s2[task] = bb
+    mean = np.zeros(C, np.float64)
+    std = np.zeros(C, np.float64)
+    total_bad = 0
+    for c in range(C):
+        a = 0.0
+        b = 0.0
+        nb = 0
+        for view in range(2):
+            base = view * C * H + c * H
+            for y in range(H):
+                a += s1[base + y]
+                b += s2[base + y]
+                nb += bad[base + y]
+        n = 2.0 * H * W - nb
+        total_bad += nb
+        if n > 0:
+            m = a / n
+            var = b / n - m * m
+            mean[c] = m
+            # relative floor: float rounding of a constant channel must not look like variation
+            std[c] = np.sqrt(var) if var > 1e-10 * max(m * m, 1e-30) else 0.0
+    return mean, std, total_bad
+
+
+@parallel_kernel
+def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q_right_mirror):
+    """Map each channel to ``round(clip((v − offset_c)·scale_c, 0, levels))`` (uint8), left and mirrored right.
+
+    Args:
+        left, right: (C, H, W) float32 stacks (finite).
+        offset, scale: (C,) float64 per-channel affine map (scale 0 = constant channel → all 0).
+        levels: top quantisation level (≤ 255).
+        q_left: (H, C, W) uint8 output. q_right_mirror: (H, C, W + D) uint8 output (padding set to 0).
+    """
+    C, H, W = left.shape
+    top = np.float32(levels)
+    zero = np.float32(0.0)
+    for y in numba.prange(H):
+        for c in range(C):
+            o = np.float32(offset[c])
+            s = np.float32(scale[c])
+            lv = left[c, y]
+            rv = right[c, y]
+            ql = q_left[y, c]
+            qr = q_right_mirror[y, c]
+            for x in range(W):
+                ql[x] = np.uint8(np.rint(min(max((lv[x] - o) * s, zero), top)))
+            for x in range(W):
+                qr[W - 1 - x] = np.uint8(np.rint(min(max((rv[x] - o) * s, zero), top)))
+            for j in range(W, W + num_disparities):
+                qr[j] = 0
+
+
+# ----------------------------------------------------------------------------------------------- texture
+@parallel_kernel
+def texture_map(q_left, radius, grad, out):
+    """Sum over channels of |horizontal| + |vertical| quantised differences, box-summed over the window.
+
+    A window without any variation (all pixels equal in every channel — e.g. an empty part of an event stack,
+    whatever the representation's empty value) has texture 0 and nothing to match.
+
+    Args: q_left (H, C, W) uint8; radius r (window (2r+1)², clipped at the border); grad (H, W) int32 scratch;
+    out (H, W) float32.
+    """
+    H, C, W = q_left.shape
+    for y in numba.prange(H):
+        g = grad[y]
+        for x in range(W):
+            g[x] = 0
+        for c in range(C):
+            q = q_left[y, c]
+            for x in range(W - 1):
+                a = q[x]
+                b = q[x + 1]
+                g[x] += np.int32(max(a, b) - min(a, b))
+            if y + 1 < H:
+                qn = q_left[y + 1, c]
+                for x in range(W):
+                    a = q[x]
+                    b = qn[x]
+                    g[x] += np.int32(max(a, b) - min(a, b))
+    for y in numba.prange(H):
+        y0 = max(0, y - radius)
+        y1 = min(H, y + radius + 1)
+        col = np.zeros(W, np.int32)
+        for yy in range(y0, y1):
+            g = grad[yy]
+            for x in range(W):
+                col[x] += g[x]
+        run = np.int32(0)
+        for x in range(min(radius, W)):
+            run += col[x]
+        o = out[y]
+        for x in range(W):
+            if x + radius < W:
+                run += col[x + radius]
+            if x - radius - 1 >= 0:
+                run -= col[x - radius - 1]
+            o[x] = np.float32(run)
+
+
+# ----------------------------------------------------------------------------------------------- cost
+@kernel
+def _pixel_cost_row(q_left, q_right_mirror, y, truncation, worst, row):
+    """Per-pixel cost of row y: Σ_c min(|qL − qR|, T) for every (x, d) (uint16 (W, D)); ``worst`` where x − d < 0."""
+    H, C, W = q_left.shape
+    D = row.shape[1]
+    t = np.uint8(truncation)
+    for x in range(W):
+        r = row[x]
+        n_in = min(D, x + 1)
+        for d in range(D):
+            r[d] = 0
+        base = W - 1 - x
+        for c in range(C):
+            lv = q_left[y, c, x]
+            qr = q_right_mirror[y, c, base:base + D]
+            for d in range(n_in):
+                # unsigned |a − b| = max − min keeps the arithmetic in 8/16-bit lanes
+                rv = qr[d]
+                a = np.uint8(max(lv, rv) - min(lv, rv))
+                r[d] = np.uint16(r[d] + min(a, t))
+        for d in range(n_in, D):
+            r[d] = np.uint16(worst)
+
+
+@kernel
+def _box_row(row, radius, out):
+    """Horizontal box sum (border replicated) of a (W, D) uint16 row into out (W, D) uint16."""
+    W, D = row.shape
+    for d in range(D):
+        out[0, d] = 0
+    for dx in range(-radius, radius + 1):
+        xx = min(max(dx, 0), W - 1)
+        for d in range(D):
+            out[0, d] = np.uint16(out[0, d] + row[xx, d])
+    for x in range(1, W):
+        xa = min(x + radius, W - 1)
+        xs = max(x - radius - 1, 0)
+        prev = out[x - 1]
+        add = row[xa]
+        sub = row[xs]
+        cur = out[x]
+        for d in range(D):
+            cur[d] = np.uint16(prev[d] + add[d] - sub[d])
+
+
+@kernel
+def _add_rows(acc, add):
+    W, D = acc.shape
+    for x in range(W):
+        a = acc[x]
+        b = add[x]
+        for d in range(D):
+            a[d] = np.uint16(a[d] + b[d])
+
+
+@kernel
+def _roll_rows(vsum, slot, new, factor, out):
+    """``vsum += new − slot``; ``slot = new``; ``out = min(255, factor · vsum)`` (uint8), in one pass."""
+    W, D = vsum.shape
+    f = np.float32(factor)
+    for x in range(W):
+        v = vsum[x]
+        s = slot[x]
+        n = new[x]
+        o = out[x]
+        for d in range(D):
+            t = np.uint16(v[d] + n[d] - s[d])
+            v[d] = t
+            s[d] = n[d]
+            o[d] = np.uint8(min(np.float32(t) * f, np.float32(255.0)))
+
+
+@parallel_kernel
+def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_block, cost):
+    """Window cost: box sum over (2r+1)² of the per-pixel channel-summed truncated absolute differences.
+
+    ``cost[y, x, d] = min(255, ⌊factor · Σ_window Σ_c min(|qL_c(x) − qR_c(x−d)|, T)⌋)`` (uint8); the window is
+    clipped (replicated) at the image border, candidates with ``x − d < 0`` get the worst cost. The window sum
+    must fit in uint16 (the caller guarantees ``(2r+1)² · C · T < 2^16``).
+
+    Args: q_left (H, C, W), q_right_mirror (H, C, W + D) uint8; cost (H, W, D) uint8 output.
+    """
+    H, W, D = cost.shape
+    C = q_left.shape[1]
+    worst = np.uint16(truncation * C)
+    n_blocks = (H + rows_per_block - 1) // rows_per_block
+    n_ring = 2 * radius + 1
+    for b in numba.prange(n_blocks):
+        y_begin = b * rows_per_block
+        y_end = min(H, y_begin + rows_per_block)
+        pix = np.empty((W, D), np.uint16)
+        box = np.empty((W, D), np.uint16)
+        ring = np.empty((n_ring, W, D), np.uint16)
+        vsum = np.zeros((W, D), np.uint16)
+        # window rows of y_begin − 1: y_begin − 1 − r … y_begin − 1 + r (clamped = replicated border); each output
+        # row then rolls the window by one row
+        for k in range(n_ring):
+            yy = min(max(y_begin - 1 - radius + k, 0), H - 1)
+            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, pix)
+            _box_row(pix, radius, ring[k])
+            _add_rows(vsum, ring[k])
+        oldest = 0
+        for y in range(y_begin, y_end):
+            yy = min(y + radius, H - 1)
+            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, pix)
+            _box_row(pix, radius, box)
+            _roll_rows(vsum, ring[oldest], box, factor, cost[y])
+            oldest = (oldest + 1) % n_ring
+
+
+@parallel_kernel
+def apply_cost_penalty(cost, ys, xs, penalty):
+    """Add an additive penalty (N, D) float32 at N pixels of the uint8 cost volume, per pixel shifted so its
+    minimum is unchanged, then clipped to [0, 255].
+
+    Shifting a pixel's whole cost vector by a constant does not change semi-global aggregation (the constant
+    cancels in ``L − min L``) nor the winner, so the shift only avoids losing the negative part to the clip.
+    """
+    D = cost.shape[2]
+    for i in numba.prange(ys.shape[0]):
+        c = cost[ys[i], xs[i]]
+        lo = np.inf
+        old_min = np.inf
+        for d in range(D):
+            v = np.float32(c[d]) + penalty[i, d]
+            lo = min(lo, v)
+            old_min = min(old_min, np.float32(c[d]))
+        for d in range(D):
+            v = np.float32(c[d]) + penalty[i, d] - lo + old_min
+            v = min(max(v, np.float32(0.0)), np.float32(255.0))
+            c[d] = np.uint8(np.rint(v))
+
+
+# ----------------------------------------------------------------------------------------------- selection
+@kernel
+def _right_winners(row, best, arg):
+    """Right-view winner of one row: ``arg[W−1−xr] = argmin_d row[xr + d, d]`` (smallest d on ties), uint16.
+
+    Indexed mirrored (``W−1−xr``) so that for a fixed left pixel x the candidates d touch one contiguous slice.
+    """
+    W, D = row.shape
+    for j in range(W):
+        best[j] = 0xFFFF
+        arg[j] = 0
+    for x in range(W):
+        base = W - 1 - x
+        n_in = min(D, x + 1)
+        r = row[x]
+        b = best[base:base + n_in]
+        a = arg[base:base + n_in]
+        for d in range(n_in):
+            v = r[d]
+            better = v < b[d]
+            b[d] = v if better else b[d]
+            a[d] = np.uint16(d) if better else a[d]
+
+
+@kernel
+def _select_row(row, valid, uniqueness, lr_tolerance, subpixel, best_right, arg_right, out):
+    """Winner-takes-all of one row (W, D) uint16 into out (W,) float32 (0 = invalid); see :func:`select_disparity`."""
+    W, D = row.shape
+    keep = (100.0 - uniqueness) / 100.0
+    if lr_tolerance >= 0:
+        _right_winners(row, best_right, arg_right)
+    for x in range(W):
+        out[x] = 0.0
+        if not valid[x]:
+            continue
+        r = row[x]
+        best = np.uint16(0xFFFF)
+        for d in range(D):
+            best = min(best, r[d])
+        first = np.uint16(0xFFFF)  # smallest d reaching the minimum (a vectorisable masked min)
+        for d in range(D):
+            first = min(first, np.uint16(d) if r[d] == best else np.uint16(0xFFFF))
+        bd = np.int64(first)
+        if bd > x:  # the right pixel would lie outside the image
+            continue
+        if uniqueness > 0:
+            second = np.uint16(0xFFFF)
+            lo = bd - 1
+            hi = bd + 1
+            for d in range(D):
+                v = r[d] if (d < lo or d > hi) else np.uint16(0xFFFF)
+                second = min(second, v)
+            if second != 0xFFFF and np.float64(second) * keep < np.float64(best):
+                continue
+        disp = np.float64(bd)
+        if subpixel and 0 < bd < D - 1:
+            cm = np.float64(r[bd - 1])
+            c0 = np.float64(r[bd])
+            cp = np.float64(r[bd + 1])
+            denom = cm + cp - 2.0 * c0
+            if denom > 0:
+                off = (cm - cp) / (2.0 * denom)
+                disp += min(max(off, -0.5), 0.5)
+        if lr_tolerance >= 0:
+            xr = np.int64(np.floor(x - disp + 0.5))
+            if xr < 0:
+                continue
+            d_right = np.int64(arg_right[W - 1 - xr])
+            if abs(d_right - bd) > lr_tolerance:
+                continue
+        if disp > 0:
+            out[x] = np.float32(disp)
+
+
+@parallel_kernel
+def select_disparity(total, valid_mask, uniqueness, lr_tolerance, subpixel, out):
+    """Winner-takes-all with uniqueness test, left–right check and parabola sub-pixel refinement.
+
+    (The matcher fuses this into the second half of the aggregation; this stand-alone form selects from a full
+    aggregated volume.)
+
+    Args:
+        total: (H, W, D) uint16 aggregated cost.
+        valid_mask: (H, W) bool; False → invalid whatever the match (no content).
+        uniqueness: percent; the best cost must beat every candidate farther than 1 px from it by this margin
+            (invalid if ``second · (100 − uniqueness)/100 < best``, as OpenCV's SGBM).
+        lr_tolerance: max |d_left − d_right| (px) of the left–right check (< 0 disables it); the right-view
+            disparities are the winners of the same volume along ``total[xr + d, d]``.
+        subpixel: parabola refinement on/off.
+        out: (H, W) float32 disparity, 0 = invalid (also where the winner is 0).
+    """
+    H, W, D = total.shape
+    for y in numba.prange(H):
+        best_right = np.empty(W, np.uint16)
+        arg_right = np.empty(W, np.uint16)
+        _select_row(total[y], valid_mask[y], uniqueness, lr_tolerance, subpixel, best_right, arg_right, out[y])
+
+
+# ----------------------------------------------------------------------------------------------- aggregation
+class SweepState:
+    """Path buffers of one sweep (uint16), kept between its two halves.
+
+    ``vert[x]`` holds the vertical path at column x; the diagonal paths are stored in place by diagonal
+    (``diag_a[(x − y) mod (W+1)]``, ``diag_b[(x + y) mod (W+1)]``), so a pixel reads its predecessor from
+    the slot it then overwrites, and the whole state stays small enough for the L2 cache. Vectors carry a
+    sentinel before the first and after the last candidate.
+    """
+
+    def __init__(self, width: int, num_disparities: int):
+        W, D = width, num_disparities
+        self.vert = np.empty((W, D + 2), np.uint16)
+        self.diag_a = np.empty((W + 1, D + 2), np.uint16)
+        self.diag_b = np.empty((W + 1, D + 2), np.uint16)
+        self.mins = np.empty((3, W + 1), np.uint16)
+        self.scratch = np.empty((6, D + 2), np.uint16)  # horizontal ping-pong + new vert / diag_a / diag_b
+        self.row = np.empty((W, D), np.uint16)  # the completed aggregated row (second half)
+        self.best_right = np.empty(W, np.uint16)
+        self.arg_right = np.empty(W, np.uint16)
+        self.reset()
+
+    def reset(self) -> None:
+        for buf in (self.vert, self.diag_a, self.diag_b, self.scratch):
+            buf[...] = 0
+            buf[:, 0] = SENTINEL
+            buf[:, -1] = SENTINEL
+        self.mins[...] = 0
+
+
+@kernel
+def _fresh(vec):
+    for d in range(1, vec.shape[0] - 1):
+        vec[d] = 0
+
+
+@kernel
+def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, p1_, p2_,
+                vert, diag_a, diag_b, mins, scratch, row, valid_mask, uniqueness, lr_tolerance, subpixel,
+                best_right, arg_right, out):
+    """Aggregate ``n_rows`` rows from ``y_first`` downwards (forward sweep) or upwards (``backward``).
+
+    Forward sweep paths: left→right, top→bottom and the diagonals from (y−1, x−1) and (y−1, x+1); the backward
+    sweep has the mirrored four. First half (``second_half`` False): write the path sum into ``total``. Second
+    half: add ``total`` (the other sweep's paths) and select the disparity of each completed row into ``out``.
+    """
+    H, W, D = cost.shape
+    M = W + 1
+    p1 = np.uint16(p1_)
+    p2 = np.uint16(p2_)
+    for k in range(n_rows):
+        y = y_first - k if backward else y_first + k
+        # paths entering the image on this row start fresh: the horizontal one at its first pixel, the
+        # diagonals at the column they come from (their slot still holds a path of an older row)
+        hp = 0
+        _fresh(scratch[0])
+        m_h = np.uint16(0)
+        if diagonals:
+            xa = W - 1 if backward else 0
+            xb = 0 if backward else W - 1
+            sa = (xa - y) % M
+            sb = (xb + y) % M
+            _fresh(diag_a[sa])
+            _fresh(diag_b[sb])
+            mins[1, sa] = 0
+            mins[2, sb] = 0
+        tgt = total[y] if not second_half else row
+        for i in range(W):
+            x = W - 1 - i if backward else i
+            cx = cost[y, x]
+            tx = tgt[x]
+            sx = total[y, x]
+            hprev = scratch[hp]
+            hcur = scratch[1 - hp]
+            vprev = vert[x]
+            vnew = scratch[2]
+            snew = scratch[5]
+            m_v = mins[0, x]
+            mh2 = np.uint16(m_h + p2)
+            mv2 = np.uint16(m_v + p2)
+            n_h = np.uint16(0xFFFF)
+            n_v = np.uint16(0xFFFF)
+            if diagonals:
+                sa = (x - y) % M
+                sb = (x + y) % M
+                aprev = diag_a[sa]
+                bprev = diag_b[sb]
+                anew = scratch[3]
+                bnew = scratch[4]
+                m_a = mins[1, sa]
+                m_b = mins[2, sb]
+                ma2 = np.uint16(m_a + p2)
+                mb2 = np.uint16(m_b + p2)
+                n_a = np.uint16(0xFFFF)
+                n_b = np.uint16(0xFFFF)
+                for d in range(1, D + 1):
+                    c = np.uint16(cx[d - 1])
+                    u = min(min(hprev[d], mh2), np.uint16(min(hprev[d - 1], hprev[d + 1]) + p1))
+                    lh = np.uint16(c + u - m_h)
+                    u = min(min(vprev[d], mv2), np.uint16(min(vprev[d - 1], vprev[d + 1]) + p1))
+                    lv = np.uint16(c + u - m_v)
+                    u = min(min(aprev[d], ma2), np.uint16(min(aprev[d - 1], aprev[d + 1]) + p1))
+                    la = np.uint16(c + u - m_a)
+                    u = min(min(bprev[d], mb2), np.uint16(min(bprev[d - 1], bprev[d + 1]) + p1))
+                    lb = np.uint16(c + u - m_b)
+                    hcur[d] = lh
+                    vnew[d] = lv
+                    anew[d] = la
+                    bnew[d] = lb
+                    n_h = min(n_h, lh)
+                    n_v = min(n_v, lv)
+                    n_a = min(n_a, la)
+                    n_b = min(n_b, lb)
+                    snew[d] = np.uint16(lh + lv + la + lb)
+                for d in range(1, D + 1):
+                    vprev[d] = vnew[d]
+                    aprev[d] = anew[d]
+                    bprev[d] = bnew[d]
+                mins[1, sa] = n_a
+                mins[2, sb] = n_b
+            else:
+                for d in range(1, D + 1):
+                    c = np.uint16(cx[d - 1])
+                    u = min(min(hprev[d], mh2), np.uint16(min(hprev[d - 1], hprev[d + 1]) + p1))
+                    lh = np.uint16(c + u - m_h)
+                    u = min(min(vprev[d], mv2), np.uint16(min(vprev[d - 1], vprev[d + 1]) + p1))
+                    lv = np.uint16(c + u - m_v)
+                    hcur[d] = lh
+                    vnew[d] = lv
+                    n_h = min(n_h, lh)
+                    n_v = min(n_v, lv)
+                    snew[d] = np.uint16(lh + lv)
+                for d in range(1, D + 1):
+                    vprev[d] = vnew[d]
+            # summing into the target in a separate loop keeps the (aliasing) total row out of the main loop,
+            # which LLVM then vectorises
+            if second_half:
+                for d in range(D):
+                    tx[d] = np.uint16(sx[d] + snew[d + 1])
+            else:
+                for d in range(D):
+                    tx[d] = snew[d + 1]
+            mins[0, x] = n_v
+            m_h = n_h
+            hp = 1 - hp
+        if second_half:
+            _select_row(row, valid_mask[y], uniqueness, lr_tolerance, subpixel, best_right, arg_right, out[y])
+
+
+@parallel_kernel
+def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, uniqueness, lr_tolerance, subpixel, out,
+                         fvert, fdiag_a, fdiag_b, fmins, fscratch, frow, fbest, farg,
+                         bvert, bdiag_a, bdiag_b, bmins, bscratch, brow, bbest, barg):
+    """Semi-global aggregation of ``cost`` (H, W, D) uint8 (4 or 8 paths) and disparity selection into ``out``.
+
+    ``total`` (H, W, D) uint16 is scratch space for the half-aggregated rows. The forward (``f*``) and backward
+    (``b*``) sweep states (see :class:`SweepState`) must be reset. Selection parameters as
+    :func:`select_disparity`.
+    """
+    H = cost.shape[0]
+    mid = H // 2
+    for phase in range(2):
+        second = phase == 1
+        for task in numba.prange(2):
+            if task == 0:  # forward sweep: rows 0 … mid−1, then mid … H−1
+                y0 = 0 if phase == 0 else mid
+                n = mid if phase == 0 else H - mid
+                _sweep_rows(cost, total, y0, n, False, second, diagonals, p1, p2, fvert, fdiag_a, fdiag_b, fmins,
+                            fscratch, frow, valid_mask, uniqueness, lr_tolerance, subpixel, fbest, farg, out)
+            else:  # backward sweep: rows H−1 … mid, then mid−1 … 0
+                y0 = H - 1 if phase == 0 else mid - 1
+                n = H - mid if phase == 0 else mid
+                _sweep_rows(cost, total, y0, n, True, second, diagonals, p1, p2, bvert, bdiag_a, bdiag_b, bmins,
+                            bscratch, brow, valid_mask, uniqueness, lr_tolerance, subpixel, bbest, barg, out)

@@ -1,0 +1,300 @@
+"""Backbone benchmark: the classical matcher against OpenCV's ``StereoSGBM`` on the same event stacks.
+
+Speed (ms per 480×640 pair, 192 disparities) and accuracy (1PE / 2PE / MAE over valid GT, official protocol:
+invalid predictions count as 0; plus the density of valid predictions) on synthetic stereo event stacks.
+
+Synthetic pairs (:func:`synthetic_pair`): a slanted background plane and fronto-parallel rectangles, each carrying
+a sparse random "event field" (edge-like occupancy, polarity, age) in its own texture coordinates; the left view
+samples each surface at ``x``, the right view at ``x − d`` (occlusions by depth order), so the right stack is the
+left one shifted by the ground-truth disparity. A band of the background and one rectangle carry no events
+(empty stack regions with valid GT: a matcher should answer "invalid" there). The event fields are rendered into
+(C, H, W) stacks in the value conventions of the eight representations (:data:`STACK_STYLES`).
+
+SGBM sees the same stacks rendered to 8-bit grey images: the channel mean, min–max scaled to 0 … 255 over both
+views jointly.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from levstereo_core.bench.timing import BenchResult
+from levstereo_core.metrics import MetricsAccumulator, prediction_density
+
+__all__ = ["SyntheticPair", "synthetic_pair", "STACK_STYLES", "render_stacks", "stacks_to_gray", "sgbm_predict", "make_sgbm",
+           "run"]
+
+STACK_STYLES: dict[str, int] = {
+    "histogram": 2, "mdes": 12, "concentration": 1, "voxelgrid": 12,
+    "tore": 12, "timesurface": 12, "ergo12": 12, "tencode": 3,
+}
+"""Stack style → channel count: synthetic stand-ins with each representation's channel count, value range and
+empty value (e.g. MDES −1/0/+1, signed voxel sums, TORE in [0, 1] with empty = 1)."""
+
+
+@dataclass(frozen=True)
+class SyntheticPair:
+    """Ground truth and per-view event fields of a synthetic stereo pair.
+
+    Attributes:
+        disparity: (H, W) float32 left-view GT disparity (> 0 everywhere).
+        occupancy_left, occupancy_right: (H, W) bool, pixel has an event.
+        polarity_left, polarity_right: (H, W) int8 in {−1, 0, +1} (0 where no event).
+        age_left, age_right: (H, W) float32 in [0, 1] (0 = newest), where an event is.
+        empty_left: (H, W) bool, left pixels on a surface without events (no content by construction).
+    """
+
+    disparity: np.ndarray
+    occupancy_left: np.ndarray
+    occupancy_right: np.ndarray
+    polarity_left: np.ndarray
+    polarity_right: np.ndarray
+    age_left: np.ndarray
+    age_right: np.ndarray
+    empty_left: np.ndarray
+
+
+def _event_field(rng: np.random.Generator, height: int, width: int, density: float, blur: float):
+    """Edge-like sparse events of a random texture on a (height, width) texture grid: occupancy, polarity, age."""
+    tex = gaussian_filter(rng.random((height, width)), blur, mode="wrap")
+    gy, gx = np.gradient(tex)
+    mag = np.hypot(gx, gy)
+    occ = (mag > np.quantile(mag, 1.0 - density)) & (rng.random((height, width)) < 0.85)
+    pol = np.where(gx + 0.3 * gy >= 0, 1, -1).astype(np.int8) * occ
+    age = gaussian_filter(rng.random((height, width)), 3.0, mode="wrap")
+    age = ((age - age.min()) / max(np.ptp(age), 1e-9)).astype(np.float32)
+    return occ, pol.astype(np.int8), age
+
+
+def synthetic_pair(rng: np.random.Generator, height: int = 480, width: int = 640, max_disparity: int = 192, *,
+                   n_objects: int = 4, density: float = 0.25, blur: float = 1.5,
+                   empty_regions: bool = True) -> SyntheticPair:
+    """A random stereo scene with known disparity (see the module docstring).
+
+    Disparities lie in ``[0.08, 0.85] · max_disparity``: the background plane is slanted in x and y, the
+    rectangles are fronto-parallel and closer (larger disparity) than the background behind them.
+    """
+    H, W, D = int(height), int(width), int(max_disparity)
+    lo, hi = 0.08 * D, 0.85 * D
+    # background plane d = a + bx·x + by·y, kept inside [lo, 0.5·hi]
+    bg_lo = lo + rng.random() * 0.1 * D
+    bg_hi = bg_lo + (0.25 + 0.15 * rng.random()) * D
+    bx = (bg_hi - bg_lo) * rng.uniform(0.2, 0.6) / W
+    by = (bg_hi - bg_lo - bx * W) / H
+    layers = []  # (d0, bx, by, x0, x1, y0, y1, field) in left-view coordinates; field in texture coords u = x + pad
+    pad = D + 2
+    tex_w = W + 2 * pad
+    field = _event_field(rng, H, tex_w, density, blur)
+    bg_empty_rows = (0, int(0.12 * H)) if empty_regions else (0, 0)  # a top band without events ("sky")
+    occ = field[0].copy()
+    occ[bg_empty_rows[0]:bg_empty_rows[1]] = False
+    layers.append((bg_lo, bx, by, -np.inf, np.inf, -np.inf, np.inf, (occ, field[1] * occ, field[2])))
+    for i in range(n_objects):
+        w = int(rng.uniform(0.12, 0.3) * W)
+        h = int(rng.uniform(0.15, 0.4) * H)
+        x0 = int(rng.uniform(0.2 * W, W - w))
+        y0 = int(rng.uniform(0.15 * H, H - h))
+        d = rng.uniform(0.5 * hi, hi)
+        f = _event_field(rng, H, tex_w, density, blur)
+        if empty_regions and i == 0:
+            f = (np.zeros_like(f[0]), np.zeros_like(f[1]), f[2])
+        layers.append((d, 0.0, 0.0, x0, x0 + w, y0, y0 + h, f))
+    layers.sort(key=lambda layer: -layer[0])  # front (largest disparity) first; constant-disparity objects only
+
+    ys = np.arange(H, dtype=np.float64)[:, None] * np.ones((1, W))
+    xs = np.ones((H, 1)) * np.arange(W, dtype=np.float64)[None, :]
+
+    def render(right: bool):
+        disp = np.zeros((H, W), np.float64)
+        occv = np.zeros((H, W), bool)
+        polv = np.zeros((H, W), np.int8)
+        agev = np.zeros((H, W), np.float32)
+        done = np.zeros((H, W), bool)
+        for d0, lbx, lby, x0, x1, y0, y1, (focc, fpol, fage) in layers:
+            # left-view x of the surface point seen at this pixel: x_left = x + d(x_left, y) for the right view
+            if right:
+                u = (xs + d0 + lby * ys) / (1.0 - lbx)
+            else:
+                u = xs.copy()
+            d = d0 + lbx * u + lby * ys
+            inside = (u >= x0) & (u < x1) & (ys >= y0) & (ys < y1) & ~done
+            ui = np.clip(np.rint(u).astype(np.int64) + pad, 0, tex_w - 1)
+            yi = ys.astype(np.int64)
+            disp[inside] = d[inside]
+            occv[inside] = focc[yi[inside], ui[inside]]
+            polv[inside] = fpol[yi[inside], ui[inside]]
+            agev[inside] = fage[yi[inside], ui[inside]]
+            done |= inside
+        return disp.astype(np.float32), occv, polv, agev
+
+    d_left, occ_l, pol_l, age_l = render(False)
+    _, occ_r, pol_r, age_r = render(True)
+    # pixels on a surface without events (the empty rectangle, the empty background band)
+    empty_left = np.zeros((H, W), bool)
+    if empty_regions:
+        empty_left[bg_empty_rows[0]:bg_empty_rows[1]] = True
+        for d0, lbx, lby, x0, x1, y0, y1, f in layers:
+            if np.isfinite(x0) and not f[0].any():
+                empty_left[int(y0):int(y1), int(x0):int(x1)] = True
+        # an occluding object in front of the empty band has events
+        for d0, lbx, lby, x0, x1, y0, y1, f in layers:
+            if np.isfinite(x0) and f[0].any():
+                empty_left[int(y0):int(y1), int(x0):int(x1)] = False
+    return SyntheticPair(d_left, occ_l, occ_r, pol_l.astype(np.int8), pol_r.astype(np.int8),
+                         age_l.astype(np.float32), age_r.astype(np.float32), empty_left)
+
+
+def render_stacks(pair: SyntheticPair, style: str) -> tuple[np.ndarray, np.ndarray]:
+    """(C, H, W) float32 left and right stacks of a pair in the value conventions of ``style``."""
+    if style not in STACK_STYLES:
+        raise ValueError(f"unknown stack style {style!r}; choose one of {', '.join(STACK_STYLES)}")
+    return (_render_one(pair.occupancy_left, pair.polarity_left, pair.age_left, style),
+            _render_one(pair.occupancy_right, pair.polarity_right, pair.age_right, style))
+
+
+def _render_one(occ: np.ndarray, pol: np.ndarray, age: np.ndarray, style: str) -> np.ndarray:
+    H, W = occ.shape
+    pos = occ & (pol > 0)
+    neg = occ & (pol < 0)
+    f32 = np.float32
+    if style == "histogram":  # counts 1–3 per polarity, min–max normalised per channel
+        count = (1 + np.floor(3 * (1 - age))).astype(f32)
+        h = np.stack([count * pos, count * neg]).astype(f32)
+        return h / np.maximum(h.reshape(2, -1).max(axis=1), 1)[:, None, None]
+    if style == "mdes":  # channel j: latest polarity if the event is among the newest ≈ 1/2^j
+        j = np.arange(12, dtype=f32)[:, None, None]
+        keep = age[None] <= np.float32(0.5) ** j * 1.0001
+        return (pol[None].astype(f32) * keep * occ[None]).astype(f32)
+    if style == "concentration":  # one float channel, signed, arbitrary scale
+        return (pol.astype(f32) * (0.2 + 0.8 * (1 - age)) * occ)[None].astype(f32) * f32(3.7)
+    if style == "voxelgrid":  # signed bilinear time splat into 12 bins, raw sums
+        tau = (1 - age) * 11
+        b = np.floor(tau).astype(np.int64)
+        frac = (tau - b).astype(f32)
+        v = np.zeros((12, H, W), f32)
+        yy, xx = np.nonzero(occ)
+        p = pol[yy, xx].astype(f32) * 2.0
+        np.add.at(v, (b[yy, xx], yy, xx), p * (1 - frac[yy, xx]))
+        nb = np.minimum(b[yy, xx] + 1, 11)
+        np.add.at(v, (nb, yy, xx), p * frac[yy, xx])
+        return v
+    if style == "tore":  # 6 positive + 6 negative queue slots, log-age in [0, 1], empty = 1
+        t = np.ones((12, H, W), f32)
+        for k in range(6):
+            slot_age = np.clip(age + 0.12 * k, 0, 1) ** 0.5
+            t[k] = np.where(pos, slot_age, 1.0)
+            t[6 + k] = np.where(neg, slot_age, 1.0)
+        return t
+    if style == "timesurface":  # 6 slices × 2 polarities, exp decay, never-hit ≈ small constant
+        ts = np.empty((12, H, W), f32)
+        for j in range(6):
+            seen = age >= (5 - j) / 6.0  # causal slices: older events appear in earlier slices
+            val = np.exp(-(age - (5 - j) / 6.0) * 3).astype(f32)
+            never = f32(np.exp(-3.0 - 0.1 * j))
+            ts[2 * j] = np.where(neg & seen, val, never)
+            ts[2 * j + 1] = np.where(pos & seen, val, never)
+        return (ts - ts.min()) / max(float(np.ptp(ts)), 1e-9)
+    if style == "ergo12":  # mixed features in [0, 1]
+        chans = [
+            occ * (1 - pol.astype(f32) ** 2 * 0.5), neg * age * 0.3, neg * (age > 0.3), (pos.astype(f32) - neg) * (age < 0.12),
+            pos * (age < 0.25), occ * (age < 0.12) * 2, pos * (1 - age), neg * (age < 0.25), neg * (1 - age),
+            pos * (1 - age) ** 2, occ * (age < 0.5) * (1 - age), occ * (age > 0.6),
+        ]
+        e = np.stack([np.asarray(c, f32) for c in chans])
+        mn = e.reshape(12, -1).min(axis=1)[:, None, None]
+        rng_ = np.ptp(e.reshape(12, -1), axis=1)[:, None, None]
+        return np.where(rng_ > 0, (e - mn) / np.where(rng_ > 0, rng_, 1), 0).astype(f32)
+    # tencode: R = ON, G = age code, B = OFF, /255
+    return np.stack([pos * 1.0, occ * (1 - age), neg * 1.0]).astype(f32)
+
+
+def stacks_to_gray(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stacks as 8-bit grey images for SGBM: channel mean, min–max over both views jointly → 0 … 255."""
+    gl = left.mean(axis=0)
+    gr = right.mean(axis=0)
+    lo = min(gl.min(), gr.min())
+    span = max(gl.max(), gr.max()) - lo
+    if span <= 0:
+        return np.zeros(gl.shape, np.uint8), np.zeros(gr.shape, np.uint8)
+    scale = 255.0 / span
+    return (np.rint((gl - lo) * scale).astype(np.uint8), np.rint((gr - lo) * scale).astype(np.uint8))
+
+
+def make_sgbm(max_disparity: int = 192, block_size: int = 5, mode: str = "sgbm"):
+    """OpenCV StereoSGBM with the usual settings (P1 = 8·b², P2 = 32·b², uniqueness 10, LR check 1 px)."""
+    import cv2
+
+    modes = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
+             "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
+    num = int(np.ceil(max_disparity / 16) * 16)
+    return cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=block_size,
+                                 P1=8 * block_size ** 2, P2=32 * block_size ** 2, disp12MaxDiff=1,
+                                 uniquenessRatio=10, speckleWindowSize=0, speckleRange=0, mode=modes[mode])
+
+
+def sgbm_predict(matcher, gray_left: np.ndarray, gray_right: np.ndarray) -> np.ndarray:
+    """(H, W) float32 disparity of SGBM, 0 where SGBM marks the pixel invalid."""
+    raw = matcher.compute(gray_left, gray_right)
+    disp = raw.astype(np.float32) / 16.0
+    disp[raw <= 0] = 0.0
+    return disp
+
+
+def _median_ms(fn, repeat: int) -> float:
+    fn()
+    samples = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return float(np.median(samples) * 1e3)
+
+
+def run(quick: bool = False) -> list[BenchResult]:
+    """Classical vs SGBM at 480×640, 192 disparities: time and accuracy on synthetic stacks."""
+    from levstereo_core.backbones import make_backbone
+
+    import cv2
+
+    H, W, D = 480, 640, 192
+    styles = ["mdes", "histogram", "tore", "voxelgrid"] if quick else list(STACK_STYLES)
+    n_scenes = 1 if quick else 3
+    repeat = 3 if quick else 7
+    rng = np.random.default_rng(2024)
+    classical = make_backbone("classical", max_disparity=D)
+    sgbm = make_sgbm(D)
+    acc_c, acc_s = MetricsAccumulator(), MetricsAccumulator()
+    dens_c, dens_s = [], []
+    t_c, t_s = [], []
+    for scene in range(n_scenes):
+        pair = synthetic_pair(rng, H, W, D)
+        for k, style in enumerate(styles):
+            left, right = render_stacks(pair, style)
+            gl, gr = stacks_to_gray(left, right)
+            pred_c = classical.predict(left, right)
+            pred_s = sgbm_predict(sgbm, gl, gr)
+            acc_c.add(pred_c, pair.disparity)
+            acc_s.add(pred_s, pair.disparity)
+            dens_c.append(prediction_density(pred_c, pair.disparity))
+            dens_s.append(prediction_density(pred_s, pair.disparity))
+            if scene == 0 and k < 2:
+                t_c.append(_median_ms(lambda: classical.predict(left, right), repeat))
+                t_s.append(_median_ms(lambda: sgbm_predict(sgbm, gl, gr), repeat))
+    mc, _ = acc_c.result()
+    ms, n = acc_s.result()
+    note = f"480x640, D=192, {n} synthetic pairs, styles {'/'.join(styles)}"
+    threads = cv2.getNumThreads()
+    out = [
+        BenchResult("classical predict 480x640 D=192", float(np.median(t_c)), "ms", target=300.0),
+        BenchResult("OpenCV StereoSGBM (MODE_SGBM) 480x640 D=192", float(np.median(t_s)), "ms",
+                    note=f"cv2 threads {threads}"),
+    ]
+    for key, unit in (("1PE", "%"), ("2PE", "%"), ("MAE", "px")):
+        out.append(BenchResult(f"classical {key}", mc[key], unit, note=note))
+        out.append(BenchResult(f"SGBM {key}", ms[key], unit, note=note))
+    out.append(BenchResult("classical density (valid pred on valid GT)", float(np.mean(dens_c)), "%"))
+    out.append(BenchResult("SGBM density (valid pred on valid GT)", float(np.mean(dens_s)), "%"))
+    return out
