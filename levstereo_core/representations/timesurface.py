@@ -1,0 +1,239 @@
+"""Time surfaces (12 channels = 6 sampling instants × 2 polarities; spec A6, ``TimeSurfaceEventStacking``).
+
+A memory ``M[q, y, x]`` (q = 0 OFF, 1 ON) starts at ``−(3τ + 1)`` µs and takes the time of each event in
+order. The six sampling instants are the first events whose normalised time ``u = (t − T0) / (T1 − T0) · 6``
+reaches 1, 2, …, 6 (``s_j``, the last one is the first event at T1). Right after event ``s_j`` the global
+surface ``S_j = exp((M − t_{s_j}) / τ)`` (both polarities, whole image; causal) is emitted, with
+``τ = 50 000 µs``. With ``normalize`` (official) each polarity is min–max scaled over its 6 surfaces jointly
+(float64, then stored as float32). Channel ``2j + q``: even = OFF, odd = ON, j = 0 the oldest instant.
+
+Units: the memory and τ are in **microseconds**; the kernel converts ``t_us = (t − T0) / 1000`` (float64,
+exact integers for microsecond data, i.e. the official relative int64 µs). The instants use the unit-free
+normalised time, computed from nanoseconds (bit-identical to the official value for microsecond data).
+
+Official edge cases, reproduced: if two instants coincide (a time gap), the official loop matches only the
+first and every later surface stays all zeros. A window of zero duration gives NaN normalised times in the
+official code, which sort after every instant, so all six instants fall on event 0: surface 0 is emitted
+right after the first event and the other five are zero. A polarity whose surfaces have zero range (the
+official code divides 0/0) is all zeros.
+
+Algorithm: the value range is known before any surface is written (the per-slice maximum is the polarity's
+newest event, the minimum the never-hit value, because exp is monotone), so each surface is written once,
+already scaled: the channel is filled with the never-hit value and only hit pixels (kept in a compact list
+with their memory) are overwritten. For microsecond data the scaled value of every whole-µs age is taken
+from a table, so ``exp`` runs once per distinct age rather than once per pixel and instant.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from levstereo_core.config import param
+from levstereo_core.events import Events
+from levstereo_core.jit import kernel
+from levstereo_core.representations._common import RepresentationInputError, check_window, is_us_aligned
+
+CHANNELS = 12
+LUT_CAP = 1 << 20
+"""Largest age table (entries per polarity); longer windows compute exp directly."""
+
+
+@dataclass(frozen=True)
+class TimeSurfaceConfig:
+    instants: int = param(6, "sampling instants per window; channels = 2 x instants (official 6)")
+    tau_us: float = param(50_000.0, "exponential decay constant in microseconds (official 50 ms)")
+    normalize: bool = param(True, "min-max scale each polarity over all its surfaces (official: True)")
+
+    def __post_init__(self) -> None:
+        if self.instants < 1:
+            raise RepresentationInputError(f"time surface needs at least one instant, got {self.instants}")
+        if not self.tau_us > 0:
+            raise RepresentationInputError(f"time surface tau_us must be positive, got {self.tau_us}")
+
+
+@kernel
+def _sampling_indices(t, instants):
+    """``s_j`` (j = 1..instants): first index with ``u >= j``; all 0 for a zero-duration window."""
+    n = t.shape[0]
+    t0 = t[0]
+    duration = t[n - 1] - t0
+    idx = np.zeros(instants, np.int64)
+    if duration == 0:
+        return idx
+    for j in range(instants):
+        target = np.float64(j + 1)
+        lo = 0
+        hi = n
+        while lo < hi:  # binary search on the monotone u_i
+            mid = (lo + hi) // 2
+            u = (np.float64(t[mid] - t0) / np.float64(duration)) * np.float64(instants)
+            if u < target:
+                lo = mid + 1
+            else:
+                hi = mid
+        idx[j] = lo
+    return idx
+
+
+@kernel
+def _surface_value(memory_ns, t0, now_us, tau, never_hit_us):
+    """``exp((M − t) / τ)`` with M in µs since ``t0`` (``never_hit_us`` for the initial memory)."""
+    m_us = never_hit_us if memory_ns == np.iinfo(np.int64).min else np.float64(memory_ns - t0) / 1000.0
+    return np.exp((m_us - now_us) / tau)
+
+
+@kernel
+def _slice_ranges(p, t, emit_at, emitted, npix, tau, never_hit_us):
+    """Per emitted instant j and polarity q: (min, max) of the surface values, shape (2, instants, 2).
+
+    The maximum is at the pixel of the newest q event so far; the minimum is the never-hit value as long as
+    some pixel has no q event yet. Returns ``exact = False`` when a polarity may have hit every pixel (then
+    the minimum needs the full memory: :func:`_slice_ranges_exact`).
+    """
+    t0 = t[0]
+    instants = emit_at.shape[0]
+    ranges = np.zeros((2, instants, 2), np.float64)
+    newest = np.full(2, np.iinfo(np.int64).min, np.int64)
+    count = np.zeros(2, np.int64)
+    exact = True
+    i = 0
+    for j in range(emitted):
+        end = emit_at[j]
+        while i <= end:
+            q = np.int64(p[i])
+            newest[q] = t[i]
+            count[q] += 1
+            i += 1
+        now_us = np.float64(t[end] - t0) / 1000.0
+        never = np.exp((never_hit_us - now_us) / tau)
+        for q in range(2):
+            if count[q] >= npix:
+                exact = False
+            ranges[q, j, 0] = never
+            ranges[q, j, 1] = _surface_value(newest[q], t0, now_us, tau, never_hit_us)
+    return ranges, exact
+
+
+@kernel
+def _slice_ranges_exact(x, y, p, t, emit_at, emitted, height, width, tau, never_hit_us):
+    """Like :func:`_slice_ranges` by simulating the memory (for windows that may hit every pixel)."""
+    npix = height * width
+    t0 = t[0]
+    instants = emit_at.shape[0]
+    ranges = np.zeros((2, instants, 2), np.float64)
+    memory = np.full(2 * npix, np.iinfo(np.int64).min, np.int64)
+    i = 0
+    for j in range(emitted):
+        end = emit_at[j]
+        while i <= end:
+            memory[np.int64(p[i]) * npix + np.int64(y[i]) * width + np.int64(x[i])] = t[i]
+            i += 1
+        now_us = np.float64(t[end] - t0) / 1000.0
+        for q in range(2):
+            low = np.inf
+            top = -np.inf
+            for k in range(npix):
+                v = _surface_value(memory[q * npix + k], t0, now_us, tau, never_hit_us)
+                low = min(low, v)
+                top = max(top, v)
+            ranges[q, j, 0] = low
+            ranges[q, j, 1] = top
+    return ranges
+
+
+@kernel
+def _scaled(v, low, span, normalize):
+    if not normalize:
+        return np.float32(v)
+    if span > 0:
+        return np.float32((v - low) / span)
+    return np.float32(v - low)
+
+
+@kernel
+def _write_surfaces(x, y, p, t, emit_at, emitted, height, width, tau, never_hit_us, low, span, normalize, use_table):
+    npix = height * width
+    instants = emit_at.shape[0]
+    t0 = t[0]
+    out = np.empty((instants, 2, npix), np.float32)
+    # Compact list of hit pixels per polarity and their memory (ns); slot[q·npix + k] = 1 + list position.
+    slot = np.zeros(2 * npix, np.int32)
+    hit_pixel = np.empty((2, min(npix, t.shape[0])), np.int64)
+    hit_time = np.empty((2, min(npix, t.shape[0])), np.int64)
+    hits = np.zeros(2, np.int64)
+    # Scaled value per whole-µs age (microsecond data): exp once per distinct age.
+    table_len = 1
+    if use_table:
+        table_len = (t[emit_at[emitted - 1]] - t0) // 1000 + 1
+    table = np.empty((2, table_len), np.float32)
+    if use_table:
+        for q in range(2):
+            for age in range(table_len):
+                # = _surface_value for a hit pixel: (M_us − t_us) is exactly −age for whole-µs times
+                table[q, age] = _scaled(np.exp(np.float64(-age) / tau), low[q], span[q], normalize)
+    i = 0
+    for j in range(instants):
+        if j >= emitted:
+            for q in range(2):
+                out[j, q, :] = _scaled(0.0, low[q], span[q], normalize)
+            continue
+        end = emit_at[j]
+        while i <= end:
+            q = np.int64(p[i])
+            k = np.int64(y[i]) * width + np.int64(x[i])
+            s = slot[q * npix + k]
+            if s == 0:
+                s = hits[q] + 1
+                hits[q] = s
+                slot[q * npix + k] = s
+                hit_pixel[q, s - 1] = k
+            hit_time[q, s - 1] = t[i]
+            i += 1
+        now = t[end]
+        now_us = np.float64(now - t0) / 1000.0
+        for q in range(2):
+            plane = out[j, q]
+            never = np.exp((never_hit_us - now_us) / tau)
+            plane[:] = _scaled(never, low[q], span[q], normalize)
+            for h in range(hits[q]):
+                m = hit_time[q, h]
+                if use_table:
+                    v = table[q, (now - m) // 1000]
+                else:
+                    v = _scaled(_surface_value(m, t0, now_us, tau, never_hit_us), low[q], span[q], normalize)
+                plane[hit_pixel[q, h]] = v
+    return out.reshape(2 * instants, height, width)
+
+
+def to_time_surface(events: Events, height: int, width: int, config: TimeSurfaceConfig = TimeSurfaceConfig()) -> np.ndarray:
+    """(2·instants, height, width) float32; channel 2j = OFF, 2j + 1 = ON surface at instant j (0 = oldest)."""
+    window = check_window(events, height, width)
+    instants = int(config.instants)
+    if window.n == 0:
+        return np.zeros((2 * instants, height, width), np.float32)
+    tau = float(config.tau_us)
+    never_hit_us = -(3.0 * tau + 1.0)  # official initial memory, µs relative to the first event
+    x, y, p, t = events.x, events.y, events.p, events.t
+    emit_at = _sampling_indices(t, instants)
+    # The official loop emits at s_0, s_1, … until two instants coincide; later surfaces stay zero.
+    emitted = 1
+    while emitted < instants and emit_at[emitted] > emit_at[emitted - 1]:
+        emitted += 1
+    npix = int(height) * int(width)
+    ranges, exact = _slice_ranges(p, t, emit_at, emitted, npix, tau, never_hit_us)
+    if not exact:
+        ranges = _slice_ranges_exact(x, y, p, t, emit_at, emitted, int(height), int(width), tau, never_hit_us)
+    low = ranges[:, :emitted, 0].min(axis=1)
+    top = ranges[:, :emitted, 1].max(axis=1)
+    if emitted < instants:  # the zero surfaces take part in the range
+        low = np.minimum(low, 0.0)
+        top = np.maximum(top, 0.0)
+    span = top - low
+    last_age_us = (int(t[emit_at[emitted - 1]]) - window.t0) // 1000
+    use_table = bool(
+        is_us_aligned(t, window.t0) and last_age_us + 1 <= min(LUT_CAP, 6 * window.n)
+    )
+    return _write_surfaces(
+        x, y, p, t, emit_at, emitted, int(height), int(width), tau, never_hit_us, low, span, bool(config.normalize), use_table
+    )

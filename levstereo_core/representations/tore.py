@@ -1,0 +1,133 @@
+"""TORE volumes, Time-Ordered Recent Events (12 channels; Baldwin et al., spec A5, ``ToreEventStacking``).
+
+Per pixel and polarity a queue keeps the ages ``a = T_s − t`` of its ``depth`` = 6 most recent events, with
+the sample time ``T_s`` = the last event of the window (``t <= T_s``, inclusive as in eventvppstereo).
+Channels 0..5 = ON queue, 6..11 = OFF queue; slot 0 = most recent. Each age becomes
+``v = max(ln(min(a, 5·10^8 µs) + 1) − ln(150 + 1), 0)``, so ages below 150 µs give 0 and an empty slot
+(age ∞) gives ``E = ln(5·10^8 + 1) − ln 151 ≈ 15.0128``. With ``normalize`` (official) each polarity group
+(6 channels jointly) is min–max scaled: typically fresh → 0, empty → 1.
+
+The ages and both constants are in **microseconds**: the kernel converts explicitly,
+``a_us = (T_s − t) / 1000`` (float64, exact integers for microsecond data).
+
+Exactness: the official code stores the ages in a float32 array, adds 1, takes a float32 ``np.log``,
+subtracts ``float32(ln 151)`` and normalises in float32. numpy's float32 log is a platform-dependent SIMD
+routine, so the kernel takes the log in float64 and rounds it to float32 (the correctly rounded value, which
+numpy's routine matches to ≤ 1 ulp); every other step is the official float32 arithmetic. The queue is filled
+in one backward pass over the events (the ``depth`` most recent per pixel and polarity, no re-scanning).
+A group with zero range — no events of that polarity (the official code divides 0/0) — is all ones, as in the
+official empty stack. The empty window gives ones (normalised) or ``float32(E)`` (not normalised), as the
+official ``make_empty_stack``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from levstereo_core.config import param
+from levstereo_core.events import Events
+from levstereo_core.jit import kernel
+from levstereo_core.representations._common import RepresentationInputError, check_window
+
+CHANNELS = 12
+MIN_TIME_US = 150.0
+"""Ages below this (µs) map to 0."""
+MAX_TIME_US = 500e6
+"""Ages are capped here (µs, = 500 s, the eventvppstereo / ERS value; Baldwin's MATLAB uses 5 s)."""
+
+
+@dataclass(frozen=True)
+class ToreConfig:
+    depth: int = param(6, "events kept per pixel and polarity; channels = 2 x depth (official 6)")
+    normalize: bool = param(True, "min-max scale each polarity group (6 channels jointly) to [0, 1] (official: True)")
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.depth <= 127:
+            raise RepresentationInputError(f"TORE depth must be in 1..127, got {self.depth}")
+
+
+@kernel
+def _log_age(age_us, log_min):
+    """The official float32 pipeline ``max(log(min(a, 5e8) + 1) − float32(ln 151), 0)`` for a float32 age."""
+    a = min(age_us, np.float32(MAX_TIME_US))
+    v = np.float32(np.log(np.float64(a + np.float32(1.0)))) - log_min
+    return max(v, np.float32(0.0))
+
+
+@kernel
+def _age_us(sample_time, t):
+    """Age in float32 microseconds (the official code stores int64 µs ages in a float32 array)."""
+    return np.float32(np.float64(sample_time - t) / 1000.0)
+
+
+@kernel
+def _tore_kernel(x, y, p, t, height, width, depth, normalize, log_min):
+    npix = height * width
+    filled = np.zeros(2 * npix, np.uint8)  # queue length per (polarity group, pixel)
+    out = np.empty((2 * depth, npix), np.float32)
+    sample_time = t[t.shape[0] - 1]
+    empty = _log_age(np.float32(np.inf), log_min)
+    inf = np.float32(np.inf)
+    low_on, low_off, top_on, top_off = inf, inf, -inf, -inf
+    full_on = 0  # pixels whose queue is full, per group
+    full_off = 0
+    # Backward pass: the first `depth` events met per (group, pixel) are its most recent ones, newest first.
+    for i in range(t.shape[0] - 1, -1, -1):
+        on = p[i] == 1
+        g = 1 - np.int64(p[i])
+        k = np.int64(y[i]) * width + np.int64(x[i])
+        slot = filled[g * npix + k]
+        if slot < depth:
+            v = _log_age(_age_us(sample_time, t[i]), log_min)
+            out[g * depth + slot, k] = v
+            filled[g * npix + k] = slot + 1
+            # Branch-free range tracking per group.
+            low_on = min(low_on, v if on else inf)
+            top_on = max(top_on, v if on else -inf)
+            low_off = min(low_off, inf if on else v)
+            top_off = max(top_off, -inf if on else v)
+            last = slot + 1 == depth
+            full_on += last & on
+            full_off += last & (not on)
+    lows = np.array([low_on, low_off], np.float32)
+    tops = np.array([top_on, top_off], np.float32)
+    fulls = np.array([full_on, full_off], np.int64)
+    for g in range(2):
+        lo = lows[g]
+        top = tops[g]
+        if fulls[g] < npix:  # some slot is empty
+            lo = min(lo, empty)
+            top = max(top, empty)
+        span = top - lo
+        fill = empty
+        if normalize:
+            fill = (empty - lo) / span if span > 0 else np.float32(1.0)
+        lengths = filled[g * npix:(g + 1) * npix]
+        for s in range(depth):
+            row = out[g * depth + s]
+            if not normalize:
+                for k in range(npix):
+                    row[k] = row[k] if lengths[k] > s else fill
+            elif span > 0:
+                for k in range(npix):
+                    row[k] = (row[k] - lo) / span if lengths[k] > s else fill
+            else:
+                row[:] = 1.0
+    return out.reshape(2 * depth, height, width)
+
+
+def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreConfig()) -> np.ndarray:
+    """(2·depth, height, width) float32: ON queue (slot 0 newest) then OFF queue of scaled log ages."""
+    window = check_window(events, height, width)
+    depth = int(config.depth)
+    log_min = np.float32(math.log(MIN_TIME_US + 1.0))
+    if window.n == 0:
+        if config.normalize:
+            return np.ones((2 * depth, height, width), np.float32)
+        # Official make_empty_stack: float64 log(5e8 + 1) − log(151), stored as float32.
+        return np.full((2 * depth, height, width), math.log(MAX_TIME_US + 1.0) - math.log(MIN_TIME_US + 1.0), np.float32)
+    return _tore_kernel(
+        events.x, events.y, events.p, events.t, int(height), int(width), depth, bool(config.normalize), log_min
+    )
