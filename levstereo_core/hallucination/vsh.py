@@ -74,17 +74,39 @@ class VSHConfig:
 
 
 # ---------------------------------------------------------------------------------------------- range
+# Min/max over float32 values via a monotone int32 key (k = b ^ ((b >> 31) & 0x7fffffff) orders the bit
+# patterns like the floats): integer min/max reductions vectorise, float ones do not in numba, so the fused
+# copy + range pass runs at memcpy speed.
 @kernel
-def _copy_minmax(src, dst):
-    """dst[:] = src[:] (1-D float32) and return (min, max) of src in the same pass."""
-    lo = np.float32(np.inf)
-    hi = np.float32(-np.inf)
+def _copy_minmax_keys(src, dst):
+    """dst[:] = src[:] on int32 views of float32 data; returns the (min, max) keys of src."""
+    lo = np.int32(0x7FFFFFFF)
+    hi = np.int32(-0x80000000)
     for i in range(src.shape[0]):
-        v = src[i]
-        dst[i] = v
-        lo = min(lo, v)
-        hi = max(hi, v)
+        b = src[i]
+        dst[i] = b
+        k = b ^ ((b >> np.int32(31)) & np.int32(0x7FFFFFFF))
+        lo = min(lo, k)
+        hi = max(hi, k)
     return lo, hi
+
+
+@kernel
+def _minmax_keys(src):
+    lo = np.int32(0x7FFFFFFF)
+    hi = np.int32(-0x80000000)
+    for i in range(src.shape[0]):
+        b = src[i]
+        k = b ^ ((b >> np.int32(31)) & np.int32(0x7FFFFFFF))
+        lo = min(lo, k)
+        hi = max(hi, k)
+    return lo, hi
+
+
+def _key_to_float(key) -> float:
+    k = np.array([key], dtype=np.int64).astype(np.int32)
+    bits = k ^ ((k >> np.int32(31)) & np.int32(0x7FFFFFFF))
+    return float(bits.view(np.float32)[0])
 
 
 def _nonzero_percentiles(stack: np.ndarray, low: float, high: float):
@@ -176,7 +198,7 @@ def _as_chw(stack: np.ndarray, name: str) -> np.ndarray:
 
 
 def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHConfig | None = None,
-        rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        rng: np.random.Generator | None = None, inplace: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Virtual Stack Hallucination on a pair of stacks.
 
     Args:
@@ -184,9 +206,14 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         hints: (H, W) left-view disparity (0 = no hint; NaN/inf ignored) or a :class:`HintMap`.
         config: :class:`VSHConfig` (default: the paper's 3×3 uniform patches, α = 0.5, splatting, occlusions).
         rng: the generator of the random values (default ``numpy.random.default_rng(0)``: deterministic).
+            The values are drawn as ``rng.random((n_hints, C, 1 or patch²)) · (S+ − S−) + S−`` with the hints in
+            row-major order.
+        inplace: write into the given stacks (C-contiguous float32) instead of copies — for pipelines that own
+            freshly built stacks; saves the two copies.
 
     Returns:
-        New float32 ``(left, right)`` stacks of the input shape (the inputs are not modified).
+        float32 ``(left, right)`` stacks of the input shape: new arrays (the inputs are not modified), or the
+        inputs themselves with ``inplace``.
     """
     config = config or VSHConfig()
     rng = np.random.default_rng(0) if rng is None else rng
@@ -200,18 +227,29 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
     if disparity.ndim != 2 or disparity.shape != (height, width):
         raise VSHError(f"hints of shape {disparity.shape} do not match the stacks' (H, W) = {(height, width)}")
 
-    left = np.empty(left_in.shape, dtype=np.float32)
-    right = np.empty(right_in.shape, dtype=np.float32)
     need_minmax = not config.fixed_range and config.range_rule == "minmax"
-    if need_minmax and left_in.dtype == np.float32 and left_in.flags.c_contiguous \
-            and right_in.dtype == np.float32 and right_in.flags.c_contiguous:
-        # one fused pass: copy and min/max (memory-bound)
-        lo_l, hi_l = _copy_minmax(left_in.reshape(-1), left.reshape(-1))
-        lo_r, hi_r = _copy_minmax(right_in.reshape(-1), right.reshape(-1))
-        s_lo, s_hi = float(min(lo_l, lo_r)), float(max(hi_l, hi_r))
+    fast = all(a.dtype == np.float32 and a.flags.c_contiguous for a in (left_in, right_in))
+    if inplace:
+        if not fast:
+            raise VSHError("inplace=True needs C-contiguous float32 stacks")
+        left, right = left_in, right_in
+        if need_minmax:
+            keys = [_minmax_keys(a.reshape(-1).view(np.int32)) for a in (left, right)]
     else:
-        np.copyto(left, left_in, casting="unsafe")
-        np.copyto(right, right_in, casting="unsafe")
+        left = np.empty(left_in.shape, dtype=np.float32)
+        right = np.empty(right_in.shape, dtype=np.float32)
+        if need_minmax and fast:
+            # one fused pass per stack: copy and min/max (memory-bound)
+            keys = [_copy_minmax_keys(src.reshape(-1).view(np.int32), dst.reshape(-1).view(np.int32))
+                    for src, dst in ((left_in, left), (right_in, right))]
+        else:
+            np.copyto(left, left_in, casting="unsafe")
+            np.copyto(right, right_in, casting="unsafe")
+            need_minmax = False
+    if need_minmax and left.size:
+        s_lo = min(_key_to_float(keys[0][0]), _key_to_float(keys[1][0]))
+        s_hi = max(_key_to_float(keys[0][1]), _key_to_float(keys[1][1]))
+    else:
         s_lo, s_hi = value_range(left, right, config)
 
     xs, ys, ds = hint_points(disparity)

@@ -1,0 +1,91 @@
+"""Benchmarks of the hallucination stage (issue 3 §7): BTH, VSH and the LiDAR projection.
+
+* BTH repeated (B = 12, K = 2, 3×3, occlusion masking) on 500 000 + 500 000 events with 3 000 hint points,
+  including hint extraction, the occlusion test, generation and both merges: target ≤ 2 ms per stereo pair.
+* VSH (3×3 uniform patches, α = 0.5, splatting, occlusions) on 12×480×640 stacks: target ≤ 2 ms; reported with
+  the two output copies (the API default), in place, and with the voxel-grid percentile range.
+* Projection of a 30 000-point cloud to a 480×640 hint map: target ≤ 2 ms.
+
+Inputs are synthetic and seeded; timings are medians (see ``bench.timing``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from levstereo_core.bench.timing import BenchResult, time_call_ms
+from levstereo_core.events import Events
+
+HEIGHT, WIDTH = 480, 640
+
+
+def _stream(rng: np.random.Generator, n: int, t_end_ns: int) -> Events:
+    return Events(
+        x=rng.integers(0, WIDTH, n).astype(np.uint16),
+        y=rng.integers(0, HEIGHT, n).astype(np.uint16),
+        t=np.sort(rng.integers(0, t_end_ns, n)).astype(np.int64),
+        p=rng.integers(0, 2, n).astype(np.int8),
+    )
+
+
+def _hints(rng: np.random.Generator, n: int) -> np.ndarray:
+    hints = np.zeros((HEIGHT, WIDTH), np.float32)
+    idx = rng.choice(HEIGHT * WIDTH, n, replace=False)
+    hints.reshape(-1)[idx] = rng.uniform(1.0, 60.0, n).astype(np.float32)
+    return hints
+
+
+def _scan(rng: np.random.Generator, n: int):
+    """A VLP-16-like scan in front of the camera: 16 rings, ranges 3–40 m."""
+    from levstereo_core.calibration import StereoCalibration
+
+    az = rng.uniform(-0.6, 0.6, n)
+    el = np.deg2rad(rng.integers(-15, 16, n) // 2 * 2).astype(np.float64)
+    r = rng.uniform(3.0, 40.0, n)
+    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], axis=1)
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # LiDAR (x fwd, y left, z up) → camera
+    calib = StereoCalibration.from_focal_baseline(WIDTH, HEIGHT, 583.3, 0.599, T_cam_lidar=T)
+    return pts.astype(np.float32), calib
+
+
+def run(quick: bool) -> list[BenchResult]:
+    from levstereo_core.geometry import lidar_to_disparity
+    from levstereo_core.hallucination import BTHConfig, VSHConfig, bth, vsh
+
+    rng = np.random.default_rng(2024)
+    repeat = 5 if quick else 30
+    n_events = 50_000 if quick else 500_000
+    left, right = _stream(rng, n_events, 50_000_000), _stream(rng, n_events, 50_000_000)
+    hints = _hints(rng, 3000)
+    results = []
+
+    gen = np.random.default_rng(0)
+    ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=BTHConfig(), rng=gen), repeat=repeat)
+    results.append(BenchResult("BTH repeated B=12 K=2 3x3, merge included", ms, "ms", target=2.0,
+                               note=f"{n_events}+{n_events} events, 3000 hints"))
+    ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=BTHConfig(mode="single"), rng=gen),
+                      repeat=repeat)
+    results.append(BenchResult("BTH single K=2 3x3, merge included", ms, "ms",
+                               note=f"{n_events}+{n_events} events, 3000 hints"))
+
+    channels = 12
+    stack_l = rng.random((channels, HEIGHT, WIDTH), dtype=np.float32)
+    stack_r = rng.random((channels, HEIGHT, WIDTH), dtype=np.float32)
+    ms = time_call_ms(lambda: vsh(stack_l, stack_r, hints, rng=gen), repeat=repeat)
+    results.append(BenchResult("VSH 3x3 alpha=0.5 splatting, min/max range, copies", ms, "ms", target=2.0,
+                               note="12x480x640, 3000 hints"))
+    work_l, work_r = stack_l.copy(), stack_r.copy()
+    ms = time_call_ms(lambda: vsh(work_l, work_r, hints, rng=gen, inplace=True), repeat=repeat)
+    results.append(BenchResult("VSH in place", ms, "ms", note="12x480x640, 3000 hints"))
+    sparse_l = np.where(stack_l < 0.3, stack_l, 0).astype(np.float32)
+    sparse_r = np.where(stack_r < 0.3, stack_r, 0).astype(np.float32)
+    ms = time_call_ms(lambda: vsh(sparse_l, sparse_r, hints, config=VSHConfig(range_rule="percentile"), rng=gen),
+                      repeat=max(3, repeat // 3))
+    results.append(BenchResult("VSH percentile range (voxel grid)", ms, "ms", note="30% non-zero values"))
+
+    points, calib = _scan(rng, 30_000)
+    ms = time_call_ms(lambda: lidar_to_disparity(points, calib.T_cam_lidar, calib.P_left, calib.P_right,
+                                                 HEIGHT, WIDTH), repeat=repeat)
+    results.append(BenchResult("LiDAR projection to disparity (z-buffer)", ms, "ms", target=2.0,
+                               note="30000 points, 480x640"))
+    return results
