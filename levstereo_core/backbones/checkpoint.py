@@ -84,7 +84,14 @@ def _safe_globals() -> list:
         (scalar, "numpy.core.multiarray.scalar"),
         (scalar, "numpy._core.multiarray.scalar"),
         (np.dtype, "numpy.dtype"),
+        # numpy ≥ 1.25 rebuilds a dtype as an instance of its class (Float64DType …), then restores its state
+        *_numpy_dtype_classes(),
     ]
+
+
+def _numpy_dtype_classes() -> list:
+    classes = {type(np.dtype(code)) for code in "?bhilqpBHILQPefdgFDGSUV"}
+    return sorted(classes, key=lambda c: c.__name__)
 
 
 def _plain(obj: Any) -> Any:
@@ -178,7 +185,7 @@ def _read(path: Path, map_location) -> Any:
         if zipfile.is_zipfile(path):
             try:  # lists GLOBAL opcodes by scanning the pickle; nothing is executed
                 unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(str(path))
-                allowed = {name for _, name in _safe_globals()}
+                allowed = {g[1] for g in _safe_globals() if isinstance(g, tuple)}
                 unsafe = [u for u in unsafe if u not in allowed]
                 if unsafe:
                     names = f" It references code that weights-only loading refuses to run: {', '.join(unsafe)}."
@@ -191,14 +198,20 @@ def _read(path: Path, map_location) -> Any:
 
 
 def _extract_state_dict(obj: Any, path: Path) -> tuple["OrderedDict[str, torch.Tensor]", Any]:
-    container = obj
+    container = None
     if isinstance(obj, Mapping):
         for key in ("model", "state_dict", "model_state_dict"):
             if key in obj and isinstance(obj[key], Mapping):
                 container = obj[key]
                 break
-    if not isinstance(container, Mapping) or not container:
-        raise CheckpointError(f"{path}: no model state dict found (expected a dict with a 'model' entry)")
+        if container is None and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+            container = obj  # a bare state dict
+    if not container:
+        found = f"top-level keys: {', '.join(map(str, list(obj)[:10]))}" if isinstance(obj, Mapping) and obj else \
+            f"found {type(obj).__name__}"
+        raise CheckpointError(
+            f"{path}: no model state dict found (expected a dict with a 'model' entry, or a bare state dict; {found})"
+        )
     state = OrderedDict()
     for key, value in container.items():
         if not isinstance(key, str) or not isinstance(value, torch.Tensor):
