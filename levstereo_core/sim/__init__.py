@@ -1,0 +1,1 @@
+"""A stereo event-camera + spinning LiDAR simulator (``levstereo synth``)."""

@@ -1,0 +1,170 @@
+"""The event-camera pixel model: log-intensity threshold crossings between rendered frames.
+
+Each pixel remembers the log intensity ``L_ref`` at which it last fired. Between two rendered frames
+``(t0, L0)`` and ``(t1, L1)`` the log intensity is taken to vary linearly; every time it crosses
+``L_ref + C_on`` (ON, p = 1) or ``L_ref − C_off`` (OFF, p = 0) the pixel emits an event at the interpolated
+crossing time and moves ``L_ref`` to the crossed level, so a large change gives several events spread over the
+interval. Thresholds vary per pixel (a fixed pattern drawn once: ``C · (1 + σ·N(0, 1))``, separately for ON and
+OFF). A crossing less than the refractory period after the pixel's last emitted event is not emitted; its level
+is still consumed (the pixel was blind while it reset). Timestamps are floored to the sensor's 1 µs resolution.
+
+Background-activity noise (the leak/shot-noise events of real sensors) is a Poisson process per pixel with
+random polarity, independent of the signal; it is what remains when the camera and the scene are still.
+
+All randomness comes from the ``numpy.random.Generator`` passed in. The crossing kernels are serial (the
+simulator runs one thread per camera) and deterministic: a first pass counts events per row, a second writes them
+at fixed offsets.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from levstereo_core.events import Events
+from levstereo_core.jit import kernel
+
+__all__ = ["DvsParameters", "DvsPixelArray", "noise_events"]
+
+SENSOR_TICK_NS = 1000  # event timestamps have 1 µs resolution (Prophesee sensors, EVT 3.0)
+
+
+@dataclass(frozen=True)
+class DvsParameters:
+    """Pixel parameters (log-intensity units for thresholds; ns for times; Hz per pixel for noise)."""
+
+    contrast_threshold: float = 0.25
+    threshold_sigma: float = 0.03
+    refractory_ns: int = 100_000
+    noise_rate_hz: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not self.contrast_threshold > 0:
+            raise ValueError(f"contrast_threshold must be positive, got {self.contrast_threshold}")
+        if self.threshold_sigma < 0:
+            raise ValueError(f"threshold_sigma must be >= 0, got {self.threshold_sigma}")
+        if self.refractory_ns < 0:
+            raise ValueError(f"refractory_ns must be >= 0, got {self.refractory_ns}")
+        if self.noise_rate_hz < 0:
+            raise ValueError(f"noise_rate_hz must be >= 0, got {self.noise_rate_hz}")
+
+
+@kernel
+def _pixel_crossings(l0, l1, ref, c_on, c_off, last, t0, dt, refractory, emit, xs, ys, ts, ps, pos, x, y):
+    """Crossings of one pixel over [t0, t0 + dt); returns (count, new_ref, new_last). Writes only if ``emit``."""
+    n = 0
+    delta = l1 - l0
+    if delta == 0.0:
+        return n, ref, last
+    t_max = t0 + dt - SENSOR_TICK_NS
+    while True:
+        if l1 >= ref + c_on:
+            level = ref + c_on
+            polarity = 1
+        elif l1 <= ref - c_off:
+            level = ref - c_off
+            polarity = 0
+        else:
+            break
+        frac = (level - l0) / delta  # in [0, 1]: ref stays within one threshold of the previous frame's level
+        t = t0 + int(frac * dt) // SENSOR_TICK_NS * SENSOR_TICK_NS
+        if t > t_max:
+            t = t_max
+        if t < t0:
+            t = t0
+        ref = level
+        if t - last >= refractory:
+            last = t
+            if emit:
+                xs[pos + n] = x
+                ys[pos + n] = y
+                ts[pos + n] = t
+                ps[pos + n] = polarity
+            n += 1
+    return n, ref, last
+
+
+@kernel
+def _count_rows(l0, l1, ref, c_on, c_off, last, t0, dt, refractory, counts):
+    height, width = l0.shape
+    dummy16 = np.empty(0, np.uint16)
+    dummy64 = np.empty(0, np.int64)
+    dummy8 = np.empty(0, np.int8)
+    for y in range(height):
+        total = 0
+        for x in range(width):
+            n, _r, _l = _pixel_crossings(np.float64(l0[y, x]), np.float64(l1[y, x]), ref[y, x], c_on[y, x],
+                                         c_off[y, x], last[y, x], t0, dt, refractory, False, dummy16, dummy16,
+                                         dummy64, dummy8, 0, x, y)
+            total += n
+        counts[y] = total
+
+
+@kernel
+def _emit_rows(l0, l1, ref, c_on, c_off, last, t0, dt, refractory, offsets, xs, ys, ts, ps):
+    height, width = l0.shape
+    for y in range(height):
+        pos = offsets[y]
+        for x in range(width):
+            n, r, lt = _pixel_crossings(np.float64(l0[y, x]), np.float64(l1[y, x]), ref[y, x], c_on[y, x],
+                                        c_off[y, x], last[y, x], t0, dt, refractory, True, xs, ys, ts, ps, pos, x, y)
+            ref[y, x] = r
+            last[y, x] = lt
+            pos += n
+
+
+class DvsPixelArray:
+    """The state of one event camera's pixels.
+
+    Args:
+        initial_log: (H, W) log intensity of the first frame (every pixel starts reset to it).
+        params: pixel parameters.
+        rng: generator for the fixed threshold pattern.
+        t_start_ns: time of the first frame.
+    """
+
+    def __init__(self, initial_log: np.ndarray, params: DvsParameters, rng: np.random.Generator, t_start_ns: int):
+        self.params = params
+        self.height, self.width = initial_log.shape
+        shape = initial_log.shape
+        c = params.contrast_threshold
+        # a threshold can vary but never vanish: clip at 20 % of the nominal value
+        self.c_on = np.maximum(c * (1.0 + params.threshold_sigma * rng.standard_normal(shape)), 0.2 * c)
+        self.c_off = np.maximum(c * (1.0 + params.threshold_sigma * rng.standard_normal(shape)), 0.2 * c)
+        self.ref = np.asarray(initial_log, dtype=np.float64).copy()
+        # "never fired": far enough in the past that the first crossing is never refractory
+        self.last = np.full(shape, np.int64(t_start_ns) - np.int64(params.refractory_ns) - SENSOR_TICK_NS, np.int64)
+        self._counts = np.empty(self.height, np.int64)
+
+    def step(self, log_prev: np.ndarray, log_next: np.ndarray, t0_ns: int, t1_ns: int) -> Events:
+        """Events of the interval [t0, t1) between two frames, ordered by pixel row then column (not by time)."""
+        dt = int(t1_ns) - int(t0_ns)
+        if dt < SENSOR_TICK_NS or dt % SENSOR_TICK_NS or int(t0_ns) % SENSOR_TICK_NS:
+            raise ValueError(f"frame times must be whole microseconds at least 1 µs apart, got {t0_ns} .. {t1_ns}")
+        p = self.params
+        _count_rows(log_prev, log_next, self.ref, self.c_on, self.c_off, self.last, int(t0_ns), dt,
+                    int(p.refractory_ns), self._counts)
+        offsets = np.zeros(self.height, np.int64)
+        np.cumsum(self._counts[:-1], out=offsets[1:])
+        total = int(self._counts.sum())
+        xs = np.empty(total, np.uint16)
+        ys = np.empty(total, np.uint16)
+        ts = np.empty(total, np.int64)
+        ps = np.empty(total, np.int8)
+        _emit_rows(log_prev, log_next, self.ref, self.c_on, self.c_off, self.last, int(t0_ns), dt,
+                   int(p.refractory_ns), offsets, xs, ys, ts, ps)
+        return Events(x=xs, y=ys, t=ts, p=ps)
+
+
+def noise_events(rng: np.random.Generator, rate_hz: float, width: int, height: int, t0_ns: int, t1_ns: int) -> Events:
+    """Background-activity events over [t0, t1): Poisson count, uniform pixels, µs times and polarities (unsorted)."""
+    ticks = (int(t1_ns) - int(t0_ns)) // SENSOR_TICK_NS
+    if rate_hz <= 0 or ticks <= 0:
+        return Events.empty()
+    n = int(rng.poisson(rate_hz * width * height * ticks * SENSOR_TICK_NS * 1e-9))
+    return Events(
+        x=rng.integers(0, width, n, dtype=np.uint16),
+        y=rng.integers(0, height, n, dtype=np.uint16),
+        t=int(t0_ns) + rng.integers(0, ticks, n, dtype=np.int64) * SENSOR_TICK_NS,
+        p=rng.integers(0, 2, n, dtype=np.int8),
+    )
