@@ -1,0 +1,184 @@
+"""Rectification on ingest: raw (distorted) event coordinates → the rectified stereo frame, through a per-pixel map.
+
+An :class:`EventRectifier` holds a **forward map** ``(H, W, 2)`` float32: for the raw pixel at row ``y``, column
+``x``, ``map[y, x] = (rectified x, rectified y)`` — the layout of DSEC's ``rectify_map.h5``
+(``dataset_formats_spec.md`` §1.4). It is built
+
+* from such a map: ``EventRectifier(forward_map)``;
+* from the ROS ``CameraInfo`` of one camera of a rectified stereo pair (``K``, ``D``, ``R``, ``P``,
+  ``distortion_model`` ``plumb_bob``/``rational_polynomial`` or ``equidistant``):
+  :meth:`EventRectifier.from_camera_info` / :meth:`EventRectifier.from_camera_info_msg`. The map is computed by
+  OpenCV (``cv2.undistortPoints`` / ``cv2.fisheye.undistortPoints`` with ``R`` and ``P``, as ROS
+  ``image_geometry`` rectifies points), evaluated at every raw pixel centre;
+* or as the identity for already rectified cameras: :meth:`EventRectifier.identity`.
+
+Applying it (:meth:`EventRectifier.apply`) follows the official code (eventvppstereo ``rectify_events`` +
+``dataset.py``): events whose rectified float coordinates fall outside ``0 <= x < width``, ``0 <= y < height``
+(or are NaN) are **dropped** (counted in ``stats.dropped_outside``), and the kept float coordinates are
+**truncated** to integers (``astype(np.int32)``, i.e. floor for these non-negative values) — not rounded.
+The whole decision is precomputed per raw pixel into a lookup table, so ``apply`` is one numba pass with one
+table load per event. Events with raw coordinates outside the map are dropped too
+(``stats.dropped_raw_out_of_range``). Order, ``t`` and ``p`` are kept.
+
+Maps computed from ``CameraInfo`` have values within 1e-4 px of an integer snapped to it: OpenCV's float
+round-off would otherwise send, e.g., an identity calibration's pixel 5 to 4.9999999 and truncation to 4.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from levstereo_core.events import Events
+from levstereo_core.jit import kernel
+
+SUPPORTED_MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
+_INVALID = np.uint32(0xFFFFFFFF)
+_SNAP_PX = 1e-4
+
+
+class RectifyError(ValueError):
+    """A rectification map or calibration is malformed."""
+
+
+@dataclass
+class RectifyStats:
+    events_in: int = 0
+    events_out: int = 0
+    dropped_outside: int = 0
+    dropped_raw_out_of_range: int = 0
+
+
+@kernel
+def _apply_lut(x, y, t, p, lut, raw_width, raw_height, out_x, out_y, out_t, out_p):
+    """Map events through ``lut`` (packed ``ry << 16 | rx`` per raw pixel, 0xFFFFFFFF = drop)."""
+    n = 0
+    outside = 0
+    raw_bad = 0
+    for i in range(x.shape[0]):
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        if xi >= raw_width or yi >= raw_height:
+            raw_bad += 1
+            continue
+        v = lut[yi * raw_width + xi]
+        if v == 0xFFFFFFFF:
+            outside += 1
+            continue
+        out_x[n] = v & 0xFFFF
+        out_y[n] = v >> 16
+        out_t[n] = t[i]
+        out_p[n] = p[i]
+        n += 1
+    return n, outside, raw_bad
+
+
+def lookup_table(forward_map: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The packed per-raw-pixel table of a forward map: ``trunc(ry) << 16 | trunc(rx)``, or 0xFFFFFFFF."""
+    fx = forward_map[..., 0].astype(np.float64)
+    fy = forward_map[..., 1].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        ok = (fx >= 0) & (fx < width) & (fy >= 0) & (fy < height)  # NaN compares False: dropped
+    lut = np.full(fx.shape, _INVALID, dtype=np.uint32)
+    # truncation as the official code's astype(np.int32) (floor, since the kept values are >= 0)
+    lut[ok] = (fy[ok].astype(np.uint32) << np.uint32(16)) | fx[ok].astype(np.uint32)
+    return lut.reshape(-1)
+
+
+class EventRectifier:
+    """Rectify events of one camera through a forward map (see the module docstring).
+
+    Args:
+        forward_map: ``(H, W, 2)`` float array; ``H × W`` is the raw sensor size.
+        width, height: size of the rectified image (default: the raw size).
+    """
+
+    def __init__(self, forward_map, width: int | None = None, height: int | None = None):
+        m = np.asarray(forward_map)
+        if m.ndim != 3 or m.shape[2] != 2 or m.shape[0] < 1 or m.shape[1] < 1:
+            raise RectifyError(f"forward map must have shape (H, W, 2), got {m.shape}")
+        if not np.issubdtype(m.dtype, np.floating):
+            raise RectifyError(f"forward map must be floating point, got {m.dtype}")
+        self.raw_height, self.raw_width = int(m.shape[0]), int(m.shape[1])
+        self.width = self.raw_width if width is None else int(width)
+        self.height = self.raw_height if height is None else int(height)
+        if not (0 < self.width < 65536 and 0 < self.height < 65536):
+            raise RectifyError(f"rectified size must be 1..65535 per side, got {self.width}x{self.height}")
+        self.forward_map = m.astype(np.float32, copy=False)
+        self._lut = lookup_table(m, self.width, self.height)
+        self.stats = RectifyStats()
+
+    # ------------------------------------------------------------------------------------------ builders
+    @classmethod
+    def identity(cls, width: int, height: int) -> "EventRectifier":
+        """For cameras whose events are already rectified (keeps every in-range event unchanged)."""
+        ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+        return cls(np.stack([xs, ys], axis=-1))
+
+    @classmethod
+    def from_camera_info(cls, K, D, R, P, width: int, height: int, distortion_model: str = "plumb_bob",
+                         out_width: int | None = None, out_height: int | None = None) -> "EventRectifier":
+        """From ROS ``CameraInfo`` fields: ``K`` 3x3, ``D`` coefficients, ``R`` 3x3, ``P`` 3x4 (row-major lists ok)."""
+        fmap = forward_map_from_camera_info(K, D, R, P, width, height, distortion_model)
+        return cls(fmap, out_width, out_height)
+
+    @classmethod
+    def from_camera_info_msg(cls, msg) -> "EventRectifier":
+        """From a ``sensor_msgs/msg/CameraInfo`` (any object with ``k d r p width height distortion_model``)."""
+        return cls.from_camera_info(msg.k, msg.d, msg.r, msg.p, int(msg.width), int(msg.height),
+                                    str(msg.distortion_model) or "plumb_bob")
+
+    # ------------------------------------------------------------------------------------------ applying
+    def apply(self, events: Events) -> Events:
+        """The rectified events (dropped ones removed; order, ``t`` and ``p`` kept)."""
+        n = len(events)
+        out = (np.empty(n, np.uint16), np.empty(n, np.uint16), np.empty(n, np.int64), np.empty(n, np.int8))
+        k, outside, raw_bad = _apply_lut(events.x, events.y, events.t, events.p, self._lut, self.raw_width,
+                                         self.raw_height, *out)
+        k = int(k)
+        s = self.stats
+        s.events_in += n
+        s.events_out += k
+        s.dropped_outside += int(outside)
+        s.dropped_raw_out_of_range += int(raw_bad)
+        return Events(x=out[0][:k], y=out[1][:k], t=out[2][:k], p=out[3][:k])
+
+    __call__ = apply
+
+
+def forward_map_from_camera_info(K, D, R, P, width: int, height: int,
+                                 distortion_model: str = "plumb_bob") -> np.ndarray:
+    """``(height, width, 2)`` float32 rectified coordinates of every raw pixel centre, computed by OpenCV."""
+    import cv2
+
+    K = _matrix(K, (3, 3), "K")
+    R = _matrix(R, (3, 3), "R")
+    P = _matrix(P, (3, 4), "P")
+    D = np.asarray(D, dtype=np.float64).reshape(-1)
+    if width <= 0 or height <= 0:
+        raise RectifyError(f"image size must be positive, got {width}x{height}")
+    ys, xs = np.mgrid[0:height, 0:width]
+    pts = np.stack([xs.ravel(), ys.ravel()], axis=-1).astype(np.float64).reshape(-1, 1, 2)
+    model = distortion_model.lower()
+    if model in ("plumb_bob", "rational_polynomial"):
+        if D.size not in (0, 4, 5, 8, 12, 14):
+            raise RectifyError(f"{model} needs 4, 5, 8, 12 or 14 distortion coefficients, got {D.size}")
+        rect = cv2.undistortPoints(pts, K, D if D.size else None, R=R, P=P)
+    elif model == "equidistant":
+        if D.size != 4:
+            raise RectifyError(f"equidistant needs 4 distortion coefficients (k1..k4), got {D.size}")
+        rect = cv2.fisheye.undistortPoints(pts, K, D.reshape(4, 1), R=R, P=P)
+    else:
+        raise RectifyError(f"unsupported distortion model {distortion_model!r}; supported: "
+                           f"{', '.join(SUPPORTED_MODELS)}")
+    fmap = rect.reshape(height, width, 2)
+    nearest = np.rint(fmap)
+    fmap = np.where(np.abs(fmap - nearest) < _SNAP_PX, nearest, fmap)
+    return fmap.astype(np.float32)
+
+
+def _matrix(value, shape, name) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.size != shape[0] * shape[1]:
+        raise RectifyError(f"{name} must have {shape[0]}x{shape[1]} elements, got {arr.size}")
+    return arr.reshape(shape)
