@@ -69,10 +69,10 @@ class HintMap:
 
 # ---------------------------------------------------------------------------------------------- projection
 @kernel
-def _zbuffer_depth(points, R, t, P, height, width, depth, winner):
+def _zbuffer_depth(points, R, t, P, height, width, depth, occupied_at):
     """Transform, project and z-buffer ``points`` (n, 3) float64 into ``depth`` (H, W) float32 (0 = empty).
 
-    ``winner`` (H, W) int32 receives the index of the winning point (valid only where depth > 0).
+    ``occupied_at`` (n,) int64 receives the flat index of every pixel when it first gets a point.
     Returns the number of occupied pixels.
     """
     occupied = 0
@@ -103,12 +103,11 @@ def _zbuffer_depth(points, R, t, P, height, width, depth, winner):
             continue
         current = depth[row, col]
         if current == 0.0:
+            occupied_at[occupied] = row * width + col
             occupied += 1
             depth[row, col] = z32
-            winner[row, col] = i
         elif z32 < current:
             depth[row, col] = z32
-            winner[row, col] = i
     return occupied
 
 
@@ -132,6 +131,19 @@ def _matrix(value, shape, name) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+def _depth_and_pixels(points_xyz, T_cam_lidar, P_left, height: int, width: int):
+    if height <= 0 or width <= 0:
+        raise GeometryError(f"image size must be positive, got {width}x{height}")
+    T = _matrix(T_cam_lidar, (4, 4), "T_cam_lidar")
+    P = _matrix(P_left, (3, 4), "P_left")
+    pts = _as_points(points_xyz)
+    depth = np.zeros((height, width), dtype=np.float32)
+    occupied_at = np.empty(pts.shape[0], dtype=np.int64)
+    n = _zbuffer_depth(pts, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), P, height, width,
+                       depth, occupied_at)
+    return depth, occupied_at[:n]
+
+
 def lidar_to_depth(points_xyz, T_cam_lidar, P_left, height: int, width: int) -> np.ndarray:
     """Z-buffered sparse depth of a LiDAR cloud in the rectified left camera.
 
@@ -144,16 +156,7 @@ def lidar_to_depth(points_xyz, T_cam_lidar, P_left, height: int, width: int) -> 
     Returns:
         (H, W) float32 camera ``z`` in metres of the nearest point per pixel, 0 where no point falls.
     """
-    if height <= 0 or width <= 0:
-        raise GeometryError(f"image size must be positive, got {width}x{height}")
-    T = _matrix(T_cam_lidar, (4, 4), "T_cam_lidar")
-    P = _matrix(P_left, (3, 4), "P_left")
-    pts = _as_points(points_xyz)
-    depth = np.zeros((height, width), dtype=np.float32)
-    winner = np.empty((height, width), dtype=np.int32)
-    _zbuffer_depth(pts, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), P, height, width,
-                   depth, winner)
-    return depth
+    return _depth_and_pixels(points_xyz, T_cam_lidar, P_left, height, width)[0]
 
 
 def lidar_to_disparity(points_xyz, T_cam_lidar, P_left, P_right, height: int, width: int) -> np.ndarray:
@@ -169,11 +172,11 @@ def lidar_to_disparity(points_xyz, T_cam_lidar, P_left, P_right, height: int, wi
         (H, W) float32 disparity ``d = f·b / z`` in pixels at the pixel each point projects to.
     """
     calib = StereoCalibration(int(width), int(height), P_left, P_right, T_cam_lidar)
-    depth = lidar_to_depth(points_xyz, calib.T_cam_lidar, calib.P_left, calib.height, calib.width)
-    occupied = np.flatnonzero(depth.ravel())
-    disparity = np.zeros_like(depth)
-    disparity.ravel()[occupied] = depth_to_disparity(depth.ravel()[occupied], calib.focal_baseline)
-    return disparity
+    depth, occupied = _depth_and_pixels(points_xyz, calib.T_cam_lidar, calib.P_left, calib.height, calib.width)
+    flat = depth.reshape(-1)
+    # reuse the depth buffer for the output: only the occupied pixels change (d = f·b / z, calibration's formula)
+    flat[occupied] = depth_to_disparity(flat[occupied], calib.focal_baseline)
+    return depth
 
 
 def project_scan(points_xyz, calibration: StereoCalibration, t_z: int) -> HintMap:

@@ -333,3 +333,24 @@ def test_equals_slot_by_slot_reference(rng):
     ref_l, ref_r = _reference_repeated(left, right, hints, cfg, seed=3)
     out_l, out_r = bth(left, right, hints, t_z=0, config=cfg, rng=np.random.default_rng(3))
     assert out_l.equals(ref_l) and out_r.equals(ref_r)
+
+
+def test_outputs_kept_by_the_caller_are_never_overwritten(rng):
+    # the merge reuses large output buffers only when no array refers to them any more
+    n = 120_000  # large enough (> 1 MiB of timestamps) to go through the buffer pool
+    left, right = _stream(rng, n, 0, 10_000_000), _stream(rng, n, 0, 10_000_000)
+    hints = np.zeros((H, W), np.float32)
+    hints[5:35:3, 25:60:3] = 6.0
+    first = bth(left, right, hints, t_z=0, rng=np.random.default_rng(1))
+    snapshot = [a.copy() for ev in first for a in (ev.x, ev.y, ev.t, ev.p)]
+    view = first[0][10:20]  # a slice keeps its buffer alive too
+    del first
+    for seed in range(3):
+        other = bth(right, left, hints * 0.5, t_z=0, rng=np.random.default_rng(seed))
+    assert other[0].is_time_sorted()
+    np.testing.assert_array_equal(view.t, snapshot[2][10:20])
+    kept = bth(left, right, hints, t_z=0, rng=np.random.default_rng(1))
+    again = bth(right, left, hints, t_z=0, rng=np.random.default_rng(2))
+    np.testing.assert_array_equal(kept[0].t, snapshot[2])
+    np.testing.assert_array_equal(kept[1].x, snapshot[4])
+    assert not np.shares_memory(kept[0].t, again[0].t)

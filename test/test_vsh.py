@@ -132,8 +132,8 @@ def test_value_range_rules():
     assert value_range(left, right) == (-50.0, 100.0)
     lo, hi = value_range(left, right, VSHConfig(range_rule="percentile"))
     nz_l, nz_r = left[left != 0], right[right != 0]
-    assert lo == pytest.approx(min(np.percentile(nz_l, 5), np.percentile(nz_r, 5)))
-    assert hi == pytest.approx(max(np.percentile(nz_l, 95), np.percentile(nz_r, 95)))
+    assert lo == min(np.percentile(nz_l, 5), np.percentile(nz_r, 5))  # bit-identical to numpy
+    assert hi == max(np.percentile(nz_l, 95), np.percentile(nz_r, 95))
     # one view empty: the other decides; both empty: min/max of the stacks (no crash)
     assert value_range(left, np.zeros_like(right), VSHConfig(range_rule="percentile")) == pytest.approx(
         (np.percentile(nz_l, 5), np.percentile(nz_l, 95)))
@@ -142,6 +142,16 @@ def test_value_range_rules():
     out_l, out_r = vsh(z, z, np.full((8, 8), 2.0, np.float32), config=VSHConfig(range_rule="percentile"))
     assert not out_l.any() and not out_r.any()
     assert value_range(z, z, VSHConfig(fixed_range=(-1.0, 1.0))) == (-1.0, 1.0)
+
+
+def test_fast_percentiles_are_bit_identical_to_numpy(rng):
+    import sys
+
+    percentiles = sys.modules["levstereo_core.hallucination.vsh"]._percentiles
+    for n in (1, 2, 3, 10, 1001):
+        for qs in ((5.0, 95.0), (0.0, 100.0), (50.0, 50.0), (12.5, 99.9)):
+            v = (rng.standard_normal(n) * 10.0 ** rng.integers(-3, 4)).astype(np.float32)
+            assert percentiles(v.copy(), qs) == list(np.percentile(v, qs))
 
 
 def test_deterministic_and_hintmap_and_2d(rng):
@@ -217,3 +227,19 @@ def test_matches_reference_on_random_scenes(rng, cfg):
     out_l, out_r = vsh(left, right, hints, config=cfg, rng=np.random.default_rng(11))
     np.testing.assert_array_equal(out_l, ref_l)
     np.testing.assert_array_equal(out_r, ref_r)
+
+
+def test_inplace_and_outputs_are_independent(rng):
+    big_l = rng.uniform(0, 1, (4, 240, 320)).astype(np.float32)  # > 1 MiB: pooled outputs
+    big_r = rng.uniform(0, 1, (4, 240, 320)).astype(np.float32)
+    hints = np.where(rng.random((240, 320)) < 0.01, rng.uniform(1, 20, (240, 320)), 0).astype(np.float32)
+    a_l, a_r = vsh(big_l, big_r, hints, rng=np.random.default_rng(1))
+    keep = a_l.copy()
+    b_l, b_r = vsh(big_r, big_l, hints, rng=np.random.default_rng(2))
+    np.testing.assert_array_equal(a_l, keep)
+    assert not np.shares_memory(a_l, b_l) and not np.shares_memory(a_r, b_r)
+    w_l, w_r = big_l.copy(), big_r.copy()
+    i_l, i_r = vsh(w_l, w_r, hints, rng=np.random.default_rng(1), inplace=True)
+    assert i_l is w_l and i_r is w_r
+    np.testing.assert_array_equal(i_l, a_l)
+    np.testing.assert_array_equal(i_r, a_r)

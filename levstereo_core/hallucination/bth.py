@@ -48,6 +48,7 @@ import numpy as np
 from levstereo_core.config import ConfigError, param
 from levstereo_core.events import Events
 from levstereo_core.geometry import HintMap, hint_points
+from levstereo_core.hallucination._pool import OUTPUT_POOL
 from levstereo_core.jit import kernel
 from levstereo_core.occlusion import visible_hints
 
@@ -343,14 +344,16 @@ def _unpack_hints(hints, t_z):
     return disparity, (None if t_z is None else int(t_z))
 
 
+
+
 def _merge_stream(real: Events, fake, slot_t, slot_off, drop: int, side: str) -> Events:
     fx, fy, ft, fp = fake
     start = min(int(drop), len(real))
     n_out = len(real) - start + ft.shape[0]
-    out_x = np.empty(n_out, dtype=np.uint16)
-    out_y = np.empty(n_out, dtype=np.uint16)
-    out_t = np.empty(n_out, dtype=np.int64)
-    out_p = np.empty(n_out, dtype=np.int8)
+    out_x = OUTPUT_POOL.array(n_out, np.uint16)
+    out_y = OUTPUT_POOL.array(n_out, np.uint16)
+    out_t = OUTPUT_POOL.array(n_out, np.int64)
+    out_p = OUTPUT_POOL.array(n_out, np.int8)
     bad = _merge(real.x, real.y, real.t, real.p, start, fx, fy, ft, fp, slot_t, slot_off,
                  out_x, out_y, out_t, out_p)
     if bad:

@@ -35,6 +35,7 @@ import numpy as np
 
 from levstereo_core.config import ConfigError, param
 from levstereo_core.geometry import HintMap, hint_points
+from levstereo_core.hallucination._pool import OUTPUT_POOL
 from levstereo_core.jit import kernel
 from levstereo_core.occlusion import visible_hints
 
@@ -109,12 +110,43 @@ def _key_to_float(key) -> float:
     return float(bits.view(np.float32)[0])
 
 
+@kernel
+def _gather_nonzero(src, out):
+    """Copy the non-zero values of a 1-D float32 array into ``out``; returns how many."""
+    n = 0
+    for i in range(src.shape[0]):
+        v = src[i]
+        out[n] = v
+        n += v != 0  # branch-free: overwritten unless non-zero
+    return n
+
+
+def _percentiles(values: np.ndarray, qs) -> list[float]:
+    """``np.percentile(values, qs)`` for float32 ``values`` without NaN (method 'linear'; bit-identical), with one
+    in-place partition at the (up to four) order statistics needed instead of numpy's copies (``values`` is
+    reordered)."""
+    n = values.shape[0]
+    virtual = [(n - 1) * (float(q) / 100.0) for q in qs]
+    prev = [min(max(int(np.floor(v)), 0), n - 1) for v in virtual]
+    nxt = [min(p + 1, n - 1) for p in prev]
+    values.partition(sorted(set(prev + nxt)))
+    out = []
+    for v, p, q in zip(virtual, prev, nxt):
+        # numpy's _lerp: the difference in the array's dtype (float32), the interpolation in float64
+        a, b, t = values[p], values[q], v - p
+        diff = float(b - a)
+        out.append(float(b) - diff * (1.0 - t) if t >= 0.5 else float(a) + diff * t)
+    return out
+
+
 def _nonzero_percentiles(stack: np.ndarray, low: float, high: float):
-    values = stack[stack != 0]
-    if values.size == 0:
+    flat = np.ascontiguousarray(stack, dtype=np.float32).reshape(-1)
+    buf = np.empty(flat.shape[0] + 1, dtype=np.float32)
+    n = _gather_nonzero(flat, buf)
+    if n == 0:
         return None
-    lo, hi = np.percentile(values, [low, high])
-    return float(lo), float(hi)
+    lo, hi = _percentiles(buf[:n], (low, high))
+    return lo, hi
 
 
 def value_range(left_stack: np.ndarray, right_stack: np.ndarray, config: VSHConfig | None = None) -> tuple[float, float]:
@@ -236,8 +268,8 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         if need_minmax:
             keys = [_minmax_keys(a.reshape(-1).view(np.int32)) for a in (left, right)]
     else:
-        left = np.empty(left_in.shape, dtype=np.float32)
-        right = np.empty(right_in.shape, dtype=np.float32)
+        left = OUTPUT_POOL.array(left_in.shape, np.float32)
+        right = OUTPUT_POOL.array(right_in.shape, np.float32)
         if need_minmax and fast:
             # one fused pass per stack: copy and min/max (memory-bound)
             keys = [_copy_minmax_keys(src.reshape(-1).view(np.int32), dst.reshape(-1).view(np.int32))
