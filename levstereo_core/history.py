@@ -105,6 +105,14 @@ class AppendResult:
 
 
 @kernel
+def _is_sorted(t):
+    for i in range(1, t.shape[0]):
+        if t[i] < t[i - 1]:
+            return False
+    return True
+
+
+@kernel
 def _merge_into(ax, ay, at, ap, bx, by, bt, bp, ox, oy, ot, op, o):
     """Stable merge of two time-sorted runs into ``out[o:]`` (``a`` first on equal times)."""
     i = 0
@@ -191,7 +199,7 @@ class EventHistory:
                 dst[:k] = src[lo:self._hi]
         elif lo:
             for arr in self._fields():
-                arr[:k] = arr[lo:self._hi]  # numpy handles the overlap
+                arr[:k] = arr[lo:self._hi]  # overlapping: numpy moves it like memmove
         self._lo, self._hi = 0, k
 
     # ------------------------------------------------------------------------------------------ queries
@@ -254,7 +262,7 @@ class EventHistory:
         cfg = self.config
         with self._lock:
             self.stats.batches += 1
-            if not events.is_time_sorted():
+            if not _is_sorted(events.t):
                 self.stats.unsorted_batches += 1
                 events = events.sorted_by_time()
             reset = False
