@@ -166,7 +166,12 @@ def value_range(left_stack: np.ndarray, right_stack: np.ndarray, config: VSHConf
 # ---------------------------------------------------------------------------------------------- kernel
 @kernel
 def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
-    """Blend the patterns into ``left``/``right`` (C, H, W) float32 in place. ``values`` (n, C, 1 or P²) float64."""
+    """Blend the patterns into ``left``/``right`` (C, H, W) float32 in place. ``values`` (n, C, 1 or P²) float64.
+
+    Hints in the given (row-major) order, then channels, then patch rows and columns (the official order; it
+    matters where splatted right-view writes of neighbouring patch columns overlap). Arithmetic in float64,
+    stored as float32, like the official numba code.
+    """
     channels, height, width = left.shape
     per_pixel = values.shape[2] > 1
     side = 2 * half + 1
@@ -179,44 +184,51 @@ def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half)
         d0 = np.int64(np.floor(dval))
         d1 = np.int64(np.ceil(dval))
         f = dval - d0
+        g = 1.0 - f
         occ = occluded[i]
+        y_lo = max(y - half, 0)
+        y_hi = min(y + half, height - 1)
+        x_lo = max(x - half, 0)
+        x_hi = min(x + half, width - 1)
+        # the right column whose bounds decide the case; fix of the official bug: without splatting the
+        # official code checks x − floor(D) + dx but writes x − round(D) + dx (possibly column −1)
+        shift = d0 if splatting else d
         for j in range(channels):
-            for dy in range(-half, half + 1):
-                ly = y + dy
-                if ly < 0 or ly > height - 1:
-                    continue
-                for dx in range(-half, half + 1):
-                    lx = x + dx
-                    if lx < 0 or lx > width - 1:
-                        continue
-                    r = values[i, j, (dy + half) * side + (dx + half) if per_pixel else 0]
-                    c0 = x - d0 + dx
-                    c1 = x - d1 + dx
-                    cr = x - d + dx
-                    main = c0 if splatting else cr  # fix: bounds-check the column actually used
-                    if main < 0 or main > width - 1:
-                        # known left-side occlusion: the match is outside the right image
-                        left[j, ly, lx] = r * alpha + left[j, ly, lx] * beta
-                    elif not occ:
-                        left[j, ly, lx] = r * alpha + left[j, ly, lx] * beta
+            lj = left[j]
+            rj = right[j]
+            for ly in range(y_lo, y_hi + 1):
+                lrow = lj[ly]
+                rrow = rj[ly]
+                base = (ly - y + half) * side - x + half
+                for lx in range(x_lo, x_hi + 1):
+                    r = values[i, j, base + lx if per_pixel else 0]
+                    main = lx - shift
+                    inside = main >= 0 and main <= width - 1
+                    if not inside or not occ:
+                        # left pattern (also for a match outside the right image: known left-side occlusion)
+                        lrow[lx] = r * alpha + lrow[lx] * beta
+                        if not inside:
+                            continue
                         if splatting:
-                            old = np.float64(right[j, ly, c0])
-                            right[j, ly, c0] = (r * alpha + old * beta) * (1.0 - f) + old * f
-                            if c1 >= 0 and c1 <= width - 1:
-                                old = np.float64(right[j, ly, c1])
-                                right[j, ly, c1] = (r * alpha + old * beta) * f + old * (1.0 - f)
+                            old = np.float64(rrow[main])
+                            rrow[main] = (r * alpha + old * beta) * g + old * f
+                            c1 = lx - d1  # <= main <= W − 1
+                            if c1 >= 0:
+                                old = np.float64(rrow[c1])
+                                rrow[c1] = (r * alpha + old * beta) * f + old * g
                         else:
-                            right[j, ly, cr] = r * alpha + right[j, ly, cr] * beta
+                            rrow[main] = r * alpha + rrow[main] * beta
                     else:
                         # occluded: right unchanged, left takes the right-view content at the match
                         if splatting:
-                            r0 = np.float64(right[j, ly, c0])
-                            # fix: the official code reads column c1 unchecked (can be −1)
-                            r1 = np.float64(right[j, ly, c1]) if c1 >= 0 and c1 <= width - 1 else r0
-                            match = r0 * (1.0 - f) + r1 * f
+                            r0 = np.float64(rrow[main])
+                            c1 = lx - d1
+                            # fix: the official code reads column x − ceil(D) + dx unchecked (can be −1)
+                            r1 = np.float64(rrow[c1]) if c1 >= 0 else r0
+                            match = r0 * g + r1 * f
                         else:
-                            match = np.float64(right[j, ly, cr])
-                        left[j, ly, lx] = match * alpha + left[j, ly, lx] * beta
+                            match = np.float64(rrow[main])
+                        lrow[lx] = match * alpha + lrow[lx] * beta
 
 
 # ---------------------------------------------------------------------------------------------- API
