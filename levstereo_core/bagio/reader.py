@@ -30,7 +30,7 @@ from typing import Iterator, Union
 import numpy as np
 
 from levstereo_core.calibration import StereoCalibration
-from levstereo_core.codecs import make_decoder
+from levstereo_core.codecs import CodecError, make_decoder
 from levstereo_core.datasets.records import DisparityFrame, LidarScan
 from levstereo_core.events import Events, concatenate
 from levstereo_core.msgdefs import EVENT_PACKET, LEGACY_EVENT_ARRAY, typestore
@@ -166,6 +166,12 @@ class Recording:
             raise BagReadError(f"{self.path}: cannot deserialize a {connection.msgtype} on {connection.topic}: "
                                f"{exc}") from exc
 
+    def _make_decoder(self, topic: str, msg):
+        try:
+            return make_decoder(msg.encoding, msg.width, msg.height)
+        except CodecError as exc:
+            raise BagReadError(f"{self.path}: {topic}: {exc}") from exc
+
     # ------------------------------------------------------------------------------------------ clocks
     def time_offsets(self) -> dict[str, int]:
         """ROS − sensor time offset of every event topic (ns), see the module docstring."""
@@ -178,7 +184,7 @@ class Recording:
                 for conn, _t, raw in self._reader.messages(connections=self._connections({topic})):
                     msg = self._decode(conn, raw)
                     if decoder is None:
-                        decoder = make_decoder(msg.encoding, msg.width, msg.height)
+                        decoder = self._make_decoder(topic, msg)
                     events = decoder.decode(msg.events, msg.time_base)
                     if len(events) == 0:
                         continue
@@ -232,7 +238,7 @@ class Recording:
                 msg = self._decode(conn, raw)
                 decoder = decoders.get(conn.topic)
                 if decoder is None:
-                    decoder = decoders[conn.topic] = make_decoder(msg.encoding, msg.width, msg.height)
+                    decoder = decoders[conn.topic] = self._make_decoder(conn.topic, msg)
                 events = decoder.decode(msg.events, msg.time_base)
                 if self.time == "ros" and len(events):
                     events = events.shifted(offsets[conn.topic])

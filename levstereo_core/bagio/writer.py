@@ -218,7 +218,11 @@ class RecordingWriter:
         self._order += 1
         if self._newest is None or stamp > self._newest:
             self._newest = stamp
-        self._drain(self._newest - self.reorder_window_ns)
+        horizon = self._newest - self.reorder_window_ns
+        for pending in self._pending.values():  # events still waiting for their packet window come first
+            if len(pending):
+                horizon = min(horizon, int(pending.t[0]))
+        self._drain(horizon)
 
     def _drain(self, before: int | None) -> None:
         while self._heap and (before is None or self._heap[0][0] < before):
