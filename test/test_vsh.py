@@ -124,22 +124,22 @@ def test_known_left_side_occlusion_writes_left_only_and_official_bugs_fixed(rng)
     assert np.isfinite(out_l).all()
 
 
-def test_value_range_rules():
+def test_value_value_ranges():
     left = np.zeros((2, 8, 8), np.float32)
     right = np.zeros((2, 8, 8), np.float32)
     left[0, :4] = np.linspace(1, 100, 32).reshape(4, 8)
     right[1, 4:] = np.linspace(-50, 10, 32).reshape(4, 8)
     assert value_range(left, right) == (-50.0, 100.0)
-    lo, hi = value_range(left, right, VSHConfig(range_rule="percentile"))
+    lo, hi = value_range(left, right, VSHConfig(value_range="percentile"))
     nz_l, nz_r = left[left != 0], right[right != 0]
     assert lo == min(np.percentile(nz_l, 5), np.percentile(nz_r, 5))  # bit-identical to numpy
     assert hi == max(np.percentile(nz_l, 95), np.percentile(nz_r, 95))
     # one view empty: the other decides; both empty: min/max of the stacks (no crash)
-    assert value_range(left, np.zeros_like(right), VSHConfig(range_rule="percentile")) == pytest.approx(
+    assert value_range(left, np.zeros_like(right), VSHConfig(value_range="percentile")) == pytest.approx(
         (np.percentile(nz_l, 5), np.percentile(nz_l, 95)))
     z = np.zeros((2, 8, 8), np.float32)
-    assert value_range(z, z, VSHConfig(range_rule="percentile")) == (0.0, 0.0)
-    out_l, out_r = vsh(z, z, np.full((8, 8), 2.0, np.float32), config=VSHConfig(range_rule="percentile"))
+    assert value_range(z, z, VSHConfig(value_range="percentile")) == (0.0, 0.0)
+    out_l, out_r = vsh(z, z, np.full((8, 8), 2.0, np.float32), config=VSHConfig(value_range="percentile"))
     assert not out_l.any() and not out_r.any()
     assert value_range(z, z, VSHConfig(fixed_range=(-1.0, 1.0))) == (-1.0, 1.0)
 

@@ -79,7 +79,7 @@ def run(quick: bool) -> list[BenchResult]:
     results.append(BenchResult("VSH in place", ms, "ms", note="12x480x640, 3000 hints"))
     sparse_l = np.where(stack_l < 0.3, stack_l, 0).astype(np.float32)
     sparse_r = np.where(stack_r < 0.3, stack_r, 0).astype(np.float32)
-    ms = time_call_ms(lambda: vsh(sparse_l, sparse_r, hints, config=VSHConfig(range_rule="percentile"), rng=gen),
+    ms = time_call_ms(lambda: vsh(sparse_l, sparse_r, hints, config=VSHConfig(value_range="percentile"), rng=gen),
                       repeat=max(3, repeat // 3))
     results.append(BenchResult("VSH percentile range (voxel grid)", ms, "ms", note="30% non-zero values"))
 

@@ -55,7 +55,7 @@ class VSHConfig:
     alpha: float = param(0.5, "blending factor: new = alpha * pattern + (1 - alpha) * old")
     splatting: bool = param(True, "split the right-view write over the floor/ceil columns of the disparity")
     mask_occlusions: bool = param(True, "occluded hints copy right content into the left instead of a pattern")
-    range_rule: str = param("minmax", "value range: minmax of both stacks, or percentile of non-zero values "
+    value_range: str = param("minmax", "value range: minmax of both stacks, or percentile of non-zero values "
                             "(voxel grids)", choices=("minmax", "percentile"))
     percentile_low: float = param(5.0, "lower percentile of the percentile rule")
     percentile_high: float = param(95.0, "upper percentile of the percentile rule")
@@ -66,8 +66,8 @@ class VSHConfig:
             raise ConfigError(f"VSHConfig.patch_size must be odd and >= 1, got {self.patch_size}")
         if not 0.0 <= self.alpha <= 1.0:
             raise ConfigError(f"VSHConfig.alpha must be in [0, 1], got {self.alpha}")
-        if self.range_rule not in ("minmax", "percentile"):
-            raise ConfigError(f"VSHConfig.range_rule: {self.range_rule!r} is not 'minmax' or 'percentile'")
+        if self.value_range not in ("minmax", "percentile"):
+            raise ConfigError(f"VSHConfig.value_range: {self.value_range!r} is not 'minmax' or 'percentile'")
         if len(self.fixed_range) not in (0, 2):
             raise ConfigError(f"VSHConfig.fixed_range must be () or (low, high), got {self.fixed_range}")
         if not 0.0 <= self.percentile_low <= self.percentile_high <= 100.0:
@@ -154,7 +154,7 @@ def value_range(left_stack: np.ndarray, right_stack: np.ndarray, config: VSHConf
     config = config or VSHConfig()
     if config.fixed_range:
         return float(config.fixed_range[0]), float(config.fixed_range[1])
-    if config.range_rule == "percentile":
+    if config.value_range == "percentile":
         ranges = [r for r in (_nonzero_percentiles(s, config.percentile_low, config.percentile_high)
                               for s in (left_stack, right_stack)) if r is not None]
         if ranges:
@@ -271,7 +271,7 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
     if disparity.ndim != 2 or disparity.shape != (height, width):
         raise VSHError(f"hints of shape {disparity.shape} do not match the stacks' (H, W) = {(height, width)}")
 
-    need_minmax = not config.fixed_range and config.range_rule == "minmax"
+    need_minmax = not config.fixed_range and config.value_range == "minmax"
     fast = all(a.dtype == np.float32 and a.flags.c_contiguous for a in (left_in, right_in))
     if inplace:
         if not fast:
