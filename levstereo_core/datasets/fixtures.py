@@ -90,11 +90,12 @@ def dsec_blosc():
 
 
 def write_dsec_events_h5(path: Path, x, y, t_rel_us, p, t_offset_us: int | None, *, ms_to_idx=None,
-                         dtypes: dict | None = None, compression=True) -> Path:
+                         dtypes: dict | None = None, compression=True, chunk_size: int | None = None) -> Path:
     """A DSEC ``events.h5``: ``events/{x u2, y u2, t u4, p u1}``, root ``ms_to_idx`` u8 and scalar ``t_offset`` i8.
 
     ``t_offset_us=None`` leaves ``t_offset`` out (allowed by DSEC's own slicer); ``dtypes`` overrides a field's
-    dtype (for malformed-file tests); ``ms_to_idx`` overrides the computed index.
+    dtype (for malformed-file tests); ``ms_to_idx`` overrides the computed index; ``chunk_size`` fixes the
+    HDF5 chunk length (default: h5py's choice).
     """
     import h5py
 
@@ -102,14 +103,17 @@ def write_dsec_events_h5(path: Path, x, y, t_rel_us, p, t_offset_us: int | None,
     dt.update(dtypes or {})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    kw = dict(chunks=True, **dsec_blosc()) if compression else {}
+    kw = dict(**dsec_blosc()) if compression else {}
     t_rel_us = np.asarray(t_rel_us, np.int64)
     with h5py.File(path, "w") as h5:
         g = h5.create_group("events")
         for name, arr in (("x", x), ("y", y), ("t", t_rel_us), ("p", p)):
-            g.create_dataset(name, data=np.asarray(arr).astype(dt[name]), **kw)
+            arr = np.asarray(arr)
+            chunks = (min(chunk_size, max(arr.size, 1)),) if chunk_size else True
+            g.create_dataset(name, data=arr.astype(dt[name]), chunks=chunks if (compression or chunk_size) else None,
+                             **kw)
         idx = compute_ms_index(t_rel_us) if ms_to_idx is None else np.asarray(ms_to_idx)
-        h5.create_dataset("ms_to_idx", data=idx.astype(dt["ms_to_idx"]), **kw)
+        h5.create_dataset("ms_to_idx", data=idx.astype(dt["ms_to_idx"]), chunks=True if compression else None, **kw)
         if t_offset_us is not None:
             h5.create_dataset("t_offset", data=np.array(t_offset_us, dtype=dt["t_offset"]))
     return path

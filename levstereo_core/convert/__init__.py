@@ -1,0 +1,1 @@
+"""Converters from DSEC, M3ED and saved simulator recordings to rosbag2 (``levstereo convert …``)."""
