@@ -188,21 +188,6 @@ def array_to_image(array_hw: np.ndarray, *, encoding: str = "32FC1", stamp_ns: i
     return msg
 
 
-def colorize_disparity(disparity: np.ndarray, max_disparity: float | None = None) -> np.ndarray:
-    """(H, W) disparity → (H, W, 3) uint8 RGB, a perceptual colour map from 0 to ``max_disparity``; invalid = black."""
-    import cv2
-
-    d = np.asarray(disparity, dtype=np.float32)
-    valid = np.isfinite(d) & (d > 0)
-    top = float(max_disparity) if max_disparity else (float(d[valid].max()) if valid.any() else 1.0)
-    scaled = np.zeros(d.shape, dtype=np.uint8)
-    if top > 0:
-        scaled[valid] = np.clip(d[valid] * (255.0 / top), 0, 255).astype(np.uint8)
-    bgr = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
-    bgr[~valid] = 0
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
 def make_disparity_image(disparity: np.ndarray, *, stamp_ns: int, frame_id: str, focal: float, baseline: float,
                          max_disparity: float, delta_d: float = 1.0 / 16):
     """(H, W) float32 disparity (0 = invalid) → ``stereo_msgs/DisparityImage`` (f in px, T in m).

@@ -63,13 +63,9 @@ class PacketStream:
         """Decode one packet (``conversions.PacketFields``); ``expected_size`` = (width, height) of the camera info."""
         out = PacketOutcome(events=Events.empty())
         w, h = int(fields.width), int(fields.height)
-        if expected_size is not None and (w, h) != tuple(expected_size):
-            out.accepted = False
-            out.problems.append(("resolution_mismatch", f"{self.name}: packet is {w}x{h} but the camera info says "
-                                                        f"{expected_size[0]}x{expected_size[1]}; packet dropped"))
-            return out
         stamp, seq = int(fields.stamp_ns), int(fields.seq)
-        # Time going backwards / driver restart: detected before decoding so the fresh decoder gets this packet.
+        # Sequence and stamp bookkeeping first: a packet that is refused below still arrived (it is no gap).
+        # Time going backwards / driver restart is detected before decoding so the fresh decoder gets this packet.
         if self._last_stamp is not None and stamp < self._last_stamp - self.time_jump_threshold_ns:
             out.reset, out.reset_reason = True, (f"{self.name}: packet stamp jumped back by "
                                                  f"{(self._last_stamp - stamp) / 1e9:.3f} s")
@@ -85,6 +81,15 @@ class PacketStream:
             elif seq <= self._last_seq:
                 out.problems.append(("out_of_order_packets",
                                      f"{self.name}: seq {seq} after {self._last_seq} (duplicate or out of order)"))
+        if self._last_seq is None or seq > self._last_seq:
+            self._last_seq = seq
+        self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
+        self.last_stamp_ns = self._last_stamp
+        if expected_size is not None and (w, h) != tuple(expected_size):
+            out.accepted = False
+            out.problems.append(("resolution_mismatch", f"{self.name}: packet is {w}x{h} but the camera info says "
+                                                        f"{expected_size[0]}x{expected_size[1]}; packet dropped"))
+            return out
         key = (fields.encoding, w, h)
         if key != self._key:
             try:
@@ -113,10 +118,6 @@ class PacketStream:
             if n:
                 out.problems.append((problem, f"{self.name}: " + text.format(n=n, w=w, h=h)))
         out.events = events
-        if self._last_seq is None or seq > self._last_seq:
-            self._last_seq = seq
-        self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
-        self.last_stamp_ns = self._last_stamp
         self.packets += 1
         self.events += len(events)
         return out

@@ -1,0 +1,609 @@
+"""fusion_node: LiDAR-event stereo fusion online — a disparity at any requested time t_d.
+
+Inputs: ``events/left``, ``events/right`` (event_camera_msgs/EventPacket, mono or evt3), the camera-info pair
+``camera/left/camera_info``, ``camera/right/camera_info``, and LiDAR hints — the 32FC1 hint images of lidar_node
+on ``lidar/hints`` (``hints_source: hints``, the default) or the raw ``lidar/points`` + ``/tf_static``
+(``hints_source: points``). Requests: a timer at ``rate_hz`` (t_d = now, on the node clock, so
+``use_sim_time`` gives recording time), ``disparity/request`` (std_msgs/Header, stamp = t_d), and optionally
+every scan (``serve_on_scan``). Outputs: ``disparity`` (stereo_msgs/DisparityImage, stamp = t_d),
+``disparity/image`` (32FC1), ``disparity/image_color`` (rgb8), and ``/diagnostics``.
+
+Each request runs exactly ``levstereo_core.pipeline`` — ``window_from_history`` on both histories, then
+``FusionPipeline.run`` with the latest scan at or before t_d from a ``ScanBuffer`` — so online results equal
+``levstereo eval`` offline. Ingestion (one callback group per camera, numba decoders without the GIL) never
+waits for inference, which runs in its own thread; a request first waits (at most ``wait_for_events_ms``) until
+both streams have passed t_d. Unservable requests are refused with a logged reason and a counter.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from event_camera_msgs.msg import EventPacket
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_msgs.msg import Header
+from stereo_msgs.msg import DisparityImage
+from tf2_msgs.msg import TFMessage
+
+from levstereo_core.backbones import BACKBONES, make_backbone
+from levstereo_core.config import ConfigError, param, to_mapping
+from levstereo_core.events import Events
+from levstereo_core.geometry import HintMap
+from levstereo_core.hallucination import BTHConfig, VSHConfig
+from levstereo_core.history import EventHistory, HistoryConfig
+from levstereo_core.pipeline import FusionConfig, FusionPipeline, RequestRejected, ScanBuffer, window_from_history
+from levstereo_core.timesync import ClockSync, TimeSyncConfig
+from levstereo_ros import qos
+from levstereo_core.visualize import colorize_disparity
+from levstereo_ros.conversions import (ConversionError, array_to_image, camera_info_arrays, cloud_fields,
+                                       image_to_array, make_disparity_image, packet_fields, stamp_to_ns)
+from levstereo_ros.hints import HintError, HintProjector, HintsConfig
+from levstereo_ros.params import as_dict, declare_and_read
+from levstereo_ros.runtime import Counters, Throttle, run
+from levstereo_ros.streams import PacketStream
+
+BACKBONE_NAMES = ("classical", "secff")
+_BACKBONE_CONFIGS = {"classical": "ClassicalConfig", "secff": "SECFFConfig"}
+
+
+def backbone_config_type(name: str) -> type:
+    """The config dataclass of a backbone (its fields become the ``<name>.*`` parameters)."""
+    import importlib
+
+    if name not in _BACKBONE_CONFIGS:
+        raise ConfigError(f"unknown backbone {name!r}; choose one of {', '.join(_BACKBONE_CONFIGS)}")
+    return getattr(importlib.import_module(BACKBONES[name]), _BACKBONE_CONFIGS[name])
+
+
+@dataclass(frozen=True)
+class FusionNodeConfig:
+    """fusion_node's own settings (the per-stage settings are the core's config dataclasses)."""
+
+    rate_hz: float = param(10.0, "serve a disparity at t_d = now this often, on the node clock (0: no timer)")
+    serve_on_scan: bool = param(False, "also serve a request at the time t_z of every new LiDAR scan")
+    hints_source: str = param("hints", "hints = lidar_node's hint images; points = project lidar/points here; "
+                              "none = no LiDAR", choices=("hints", "points", "none"))
+    backbone: str = param("classical", "stereo backbone (its settings: <backbone>.*)", choices=BACKBONE_NAMES)
+    frame_id: str = param("", "frame_id of the outputs (empty: the left camera info's)")
+    wait_for_events_ms: float = param(250.0, "a request waits at most this long (wall) for both streams to pass t_d")
+    max_lead_ms: float = param(1000.0, "refuse a t_d more than this ahead of the newest packet of either stream")
+    request_queue: int = param(4, "pending requests; when full the oldest is refused (inference cannot keep up)")
+    time_jump_threshold_ns: int = param(1_000_000_000, "stamps stepping back by more than this reset the histories")
+    rectify_events: bool = param(True, "rectify events with the camera infos' K, D, R, P (identity maps skipped)")
+    scan_buffer: int = param(16, "LiDAR scans kept to pick the latest at or before t_d")
+    event_queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "subscription queue of each event topic")
+    diagnostics_period_s: float = param(1.0, "period of /diagnostics")
+    warn_period_s: float = param(5.0, "a repeated warning is logged at most once per this many seconds")
+    warm_up: bool = param(True, "run one tiny request at start-up so the numba kernels are loaded before serving")
+
+
+class _Stats:
+    """Rolling timing samples (ms) for diagnostics."""
+
+    def __init__(self, n: int = 200):
+        self._v: deque[float] = deque(maxlen=n)
+        self._lock = threading.Lock()
+
+    def add(self, value: float) -> None:
+        with self._lock:
+            self._v.append(float(value))
+
+    def summary(self) -> tuple[float, float, float]:
+        with self._lock:
+            if not self._v:
+                return float("nan"), float("nan"), float("nan")
+            a = np.asarray(self._v)
+        return float(a[-1]), float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def _history_counts(history) -> dict[str, int]:
+    """Late (inserted in order) and dropped (outside the horizon / over capacity) event counts of a history."""
+    stats = history.stats
+    return {"late": int(stats.late_inserted), "dropped": int(stats.late_dropped),
+            "evicted": int(stats.evicted_capacity + stats.evicted_horizon)}
+
+
+def _camera_info_changed(a, b) -> bool:
+    key = lambda m: (tuple(m.k), tuple(m.d), tuple(m.r), tuple(m.p), m.width, m.height, m.distortion_model)
+    return key(a) != key(b)
+
+
+def _make_rectifier(msg):
+    """The core's per-pixel rectifier for a camera info, or None when the camera is already rectified
+    (D = 0, R = I, K = P[:, :3]: the map would be the identity)."""
+    arrays = camera_info_arrays(msg)
+    if not np.any(arrays["D"]) and np.allclose(arrays["R"], np.eye(3)) and np.allclose(arrays["K"], arrays["P"][:, :3]):
+        return None
+    from levstereo_core.rectify import EventRectifier
+
+    return EventRectifier.from_camera_info(arrays["K"], arrays["D"], arrays["R"], arrays["P"], arrays["width"],
+                                           arrays["height"], distortion_model=arrays["distortion_model"])
+
+
+class _Camera:
+    """One camera's ingest state: packet bookkeeping, rectifier, history, rates."""
+
+    def __init__(self, side: str, history_config, jump_threshold_ns: int):
+        self.side = side
+        self.stream = PacketStream(side, time_jump_threshold_ns=jump_threshold_ns)
+        self.history = EventHistory(history_config)
+        self.rectifier = None
+        self.watermark_ns: int | None = None  # newest packet stamp / event time seen (ROS time)
+        self.events_since = 0
+        self.packets_since = 0
+
+
+class FusionNode(Node):
+    def __init__(self):
+        super().__init__("fusion_node")
+        self.cfg: FusionNodeConfig = declare_and_read(self, "", FusionNodeConfig)
+        self.fusion_config: FusionConfig = declare_and_read(self, "fusion", FusionConfig)
+        self.history_config = declare_and_read(self, "history", HistoryConfig)
+        self.timesync_config = declare_and_read(self, "timesync", TimeSyncConfig)
+        self.bth_config = declare_and_read(self, "bth", BTHConfig)
+        self.vsh_config = declare_and_read(self, "vsh", VSHConfig)
+        self.backbone_config = declare_and_read(self, self.cfg.backbone, backbone_config_type(self.cfg.backbone))
+        self.hints_config = declare_and_read(self, "hints", HintsConfig)
+        self.counters = Counters()
+        self.throttle = Throttle(self.cfg.warn_period_s)
+        self.log = self.get_logger()
+
+        self.backbone = make_backbone(self.cfg.backbone, **to_mapping(self.backbone_config))
+        self._state = threading.RLock()  # histories, calibration, pipeline, scans
+        self._cams = {side: _Camera(side, self.history_config, self.cfg.time_jump_threshold_ns)
+                      for side in ("left", "right")}
+        # One sensor clock for the hardware-synchronised pair; histories stay in sensor time and each request's
+        # t_d (and scan time) is converted once (levstereo_core.timesync's recommended use).
+        self._sync = ClockSync(self.timesync_config)
+        self._projector = HintProjector(self.hints_config)
+        self._infos: dict[str, CameraInfo] = {}
+        self._calibration = None
+        self._pipeline: FusionPipeline | None = None
+        self._scans = ScanBuffer(self.cfg.scan_buffer)
+        self._last_scan_t: int | None = None
+        self._requests: deque = deque()
+        self._cv = threading.Condition()
+        self._ingested = threading.Condition()
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self.latency_ms = _Stats()
+        self.inference_ms = _Stats()
+        self.lag_ms = _Stats()
+        self._last_served: dict = {}
+        self._diag_wall = time.monotonic()
+
+        # ---- ROS interfaces
+        ev_qos = qos.event_qos(self.cfg.event_queue_depth)
+        groups = {side: MutuallyExclusiveCallbackGroup() for side in ("left", "right")}
+        self.create_subscription(EventPacket, "events/left", lambda m: self._on_packet("left", m), ev_qos,
+                                 callback_group=groups["left"])
+        self.create_subscription(EventPacket, "events/right", lambda m: self._on_packet("right", m), ev_qos,
+                                 callback_group=groups["right"])
+        misc = MutuallyExclusiveCallbackGroup()
+        lidar = MutuallyExclusiveCallbackGroup()
+        for side in ("left", "right"):
+            self.create_subscription(CameraInfo, f"camera/{side}/camera_info",
+                                     lambda m, s=side: self._on_camera_info(s, m), qos.sensor_qos(5),
+                                     callback_group=misc)
+        if self.cfg.hints_source == "hints":
+            self.create_subscription(Image, "lidar/hints", self._on_hint_image, qos.sensor_qos(5),
+                                     callback_group=lidar)
+        elif self.cfg.hints_source == "points":
+            self.create_subscription(PointCloud2, "lidar/points", self._on_points, qos.sensor_qos(5),
+                                     callback_group=lidar)
+            self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, qos.tf_static_qos(),
+                                     callback_group=misc)
+        self.create_subscription(Header, "disparity/request", self._on_request, qos.result_qos(20),
+                                 callback_group=misc)
+        self._pub_disp = self.create_publisher(DisparityImage, "disparity", qos.result_qos(10))
+        self._pub_image = self.create_publisher(Image, "disparity/image", qos.result_qos(10))
+        self._pub_color = self.create_publisher(Image, "disparity/image_color", qos.result_qos(10))
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos.result_qos(10))
+        if self.cfg.rate_hz > 0:
+            self.create_timer(1.0 / self.cfg.rate_hz, self._on_timer, callback_group=misc)
+        self.create_timer(self.cfg.diagnostics_period_s, self._publish_diagnostics, callback_group=misc,
+                          clock=self._wall_clock())
+        threshold = Duration(nanoseconds=-max(1, self.cfg.time_jump_threshold_ns))
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=threshold, on_clock_change=False),
+            post_callback=self._on_clock_jump)
+        self._worker = threading.Thread(target=self._work, name="inference", daemon=True)
+        self._worker.start()
+        self.log.info(f"fusion {as_dict(self.fusion_config)}; backbone {self.cfg.backbone}; "
+                      f"hints from {self.cfg.hints_source}; timer {self.cfg.rate_hz} Hz")
+
+    def _wall_clock(self):
+        from rclpy.clock import Clock, ClockType
+
+        return Clock(clock_type=ClockType.STEADY_TIME)
+
+    # ------------------------------------------------------------------------------------------- helpers
+    def _problem(self, key: str, text: str, amount: int = 1) -> None:
+        """Count a problem and log it (throttled per key)."""
+        self.counters.add(key, amount)
+        if self.throttle(key):
+            suppressed = self.throttle.suppressed.pop(key, 0)
+            self.log.warning(text + (f" ({suppressed} similar suppressed)" if suppressed else ""))
+
+    def _reset_all(self, reason: str, *, keep_sync: bool = False) -> None:
+        """Time went backwards (looping bag, clock reset, restarted camera): start the histories over."""
+        with self._state:
+            for cam in self._cams.values():
+                cam.history.reset()
+                cam.stream.reset()
+                cam.watermark_ns = None
+            if not keep_sync:
+                self._sync.reset()
+            self._scans.clear()
+            self._last_scan_t = None
+        with self._cv:
+            dropped = len(self._requests)
+            self._requests.clear()
+        self.counters.add("time_resets")
+        if dropped:
+            self.counters.add("requests_refused", dropped)
+        self.log.warning(f"histories reset: {reason}")
+
+    # ------------------------------------------------------------------------------------------- ingest
+    def _on_packet(self, side: str, msg: EventPacket) -> None:
+        cam = self._cams[side]
+        fields = packet_fields(msg)
+        info = self._infos.get(side)
+        expected = (int(info.width), int(info.height)) if info is not None else None
+        outcome = cam.stream.accept(fields, expected)
+        if outcome.reset:
+            self._reset_all(outcome.reset_reason)
+            outcome.reset = False
+        for key, text in outcome.problems:
+            self._problem(key, text, outcome.gap if key == "seq_gaps" else 1)
+        self.counters.add(f"packets_{side}")
+        if not outcome.accepted:
+            self.counters.add("packets_refused")
+            return
+        events = outcome.events
+        with self._state:
+            if len(events):
+                update = self._sync.observe_packet(fields.stamp_ns, events, side)
+                if update.reset:
+                    self._reset_all(f"{side}: sensor time went back (camera restarted or recording looped)",
+                                    keep_sync=True)
+                elif not update.accepted:
+                    self.counters.add("timesync_outliers")
+            # header stamps are ROS time: a packet, even an empty one, says the stream got that far
+            newest = fields.stamp_ns
+            if len(events) and self._sync.is_locked:
+                newest = max(newest, int(self._sync.to_ros(int(events.t[-1]))))
+            if cam.rectifier is not None and len(events):
+                events = self._rectify(cam.rectifier, events)
+            before = _history_counts(cam.history)
+            if len(events):
+                result = cam.history.append(events)
+                if result.reset:  # this history saw time go back by itself: the other camera starts over too
+                    for other in self._cams.values():
+                        if other is not cam:
+                            other.history.reset()
+                            other.watermark_ns = None
+                    self._scans.clear()
+                    self.counters.add("time_resets")
+                    self.log.warning(f"histories reset: {side} events went back in time")
+            after = _history_counts(cam.history)
+            cam.watermark_ns = newest if cam.watermark_ns is None else max(cam.watermark_ns, newest)
+            cam.events_since += len(events)
+            cam.packets_since += 1
+        late = after["late"] - before["late"]
+        dropped = after["dropped"] - before["dropped"]
+        if late:
+            self.counters.add("late_packets")
+        if dropped:
+            self._problem("late_events_dropped", f"{side}: {dropped} late events older than the history horizon "
+                                                 f"dropped", dropped)
+        with self._ingested:
+            self._ingested.notify_all()
+
+    @staticmethod
+    def _rectify(rectifier, events):
+        return rectifier.rectify(events)
+
+    def _on_camera_info(self, side: str, msg: CameraInfo) -> None:
+        with self._state:
+            old = self._infos.get(side)
+            self._infos[side] = msg
+            try:
+                changed = self._projector.set_camera_info(side, msg)
+            except ConversionError as exc:
+                self._problem("bad_camera_info", f"camera info pair refused: {exc}")
+                return
+            if old is None or _camera_info_changed(old, msg):
+                self._cams[side].rectifier = _make_rectifier(msg) if self.cfg.rectify_events else None
+            if not changed:
+                return
+            calib = self._projector.calibration
+            size_changed = self._calibration is None or (self._calibration.width, self._calibration.height) != \
+                (calib.width, calib.height)
+            self._calibration = calib
+            try:
+                self._pipeline = FusionPipeline(self.fusion_config, calib.height, calib.width, self.backbone,
+                                                bth_config=self.bth_config, vsh_config=self.vsh_config)
+            except (ValueError, ConfigError) as exc:
+                self._problem("config_errors", f"cannot build the fusion pipeline: {exc}")
+                self._pipeline = None
+                return
+            if size_changed and any(len(c.history) for c in self._cams.values()):
+                self._reset_all(f"sensor size is now {calib.width}x{calib.height}")
+        self.log.info(f"calibration {calib.width}x{calib.height}, f = {calib.focal:.2f} px, "
+                      f"b = {calib.baseline:.4f} m")
+
+    def _on_tf_static(self, msg: TFMessage) -> None:
+        try:
+            self._projector.add_tf_static(msg)
+        except ConversionError as exc:
+            self._problem("bad_transforms", f"/tf_static: {exc}")
+
+    def _add_scan(self, hints) -> None:
+        with self._state:
+            if self._last_scan_t is not None and hints.t_z < self._last_scan_t - self.cfg.time_jump_threshold_ns:
+                self._scans.clear()
+                self._problem("scan_time_resets", f"LiDAR scan time jumped back by "
+                                                  f"{(self._last_scan_t - hints.t_z) / 1e9:.3f} s; scans cleared")
+            self._last_scan_t = hints.t_z
+            self._scans.add(hints)
+        self.counters.add("scans")
+        if self.cfg.serve_on_scan:
+            self._enqueue(hints.t_z, "scan")
+
+    def _on_hint_image(self, msg: Image) -> None:
+        try:
+            disparity = image_to_array(msg)
+        except ConversionError as exc:
+            self._problem("bad_hints", f"hint image skipped: {exc}")
+            return
+        if disparity.ndim != 2:
+            self._problem("bad_hints", f"hint image skipped: encoding {msg.encoding} is not single-channel")
+            return
+        calib = self._calibration
+        if calib is not None and disparity.shape != (calib.height, calib.width):
+            self._problem("resolution_mismatch", f"hint image is {disparity.shape[1]}x{disparity.shape[0]} but the "
+                                                 f"camera info says {calib.width}x{calib.height}; skipped")
+            return
+        bad = ~np.isfinite(disparity) | (disparity < 0)
+        if bad.any():
+            self._problem("non_finite_hints", f"hint image has {int(bad.sum())} NaN/inf/negative pixels; "
+                                              "treated as no hint")
+            disparity = np.where(bad, 0, disparity)
+        self._add_scan(HintMap(disparity=disparity.astype(np.float32), t_z=stamp_to_ns(msg.header.stamp)))
+
+    def _on_points(self, msg: PointCloud2) -> None:
+        try:
+            hints, n_total, n_bad = self._projector.project(cloud_fields(msg))
+        except HintError as exc:
+            self.counters.add("bad_clouds")
+            self._problem(f"scans_skipped_{exc.key}", f"scan skipped: {exc}")
+            return
+        if n_bad:
+            self._problem("non_finite_points", f"scan has {n_bad} of {n_total} points with NaN/inf; dropped", n_bad)
+        self._add_scan(hints)
+
+    # ------------------------------------------------------------------------------------------- requests
+    def _enqueue(self, t_d: int, source: str) -> None:
+        with self._cv:
+            if len(self._requests) >= max(1, self.cfg.request_queue):
+                old = self._requests.popleft()
+                self._refuse(old[0], "request queue full: inference cannot keep up with the request rate",
+                             "queue_full")
+            self._requests.append((int(t_d), source, time.monotonic()))
+            self.counters.add(f"requests_{source}")
+            self._cv.notify()
+
+    def _on_timer(self) -> None:
+        now = self.get_clock().now().nanoseconds
+        if now <= 0:
+            return  # use_sim_time and no /clock yet
+        self._enqueue(now, "timer")
+
+    def _on_request(self, msg: Header) -> None:
+        self._enqueue(stamp_to_ns(msg.stamp), "topic")
+
+    def _on_clock_jump(self, jump) -> None:
+        if jump.delta.nanoseconds < 0:
+            self._reset_all(f"the clock jumped back by {-jump.delta.nanoseconds / 1e9:.3f} s")
+
+    def _refuse(self, t_d: int, reason: str, key: str = "unservable") -> None:
+        self.counters.add("requests_refused")
+        self._problem(f"refused_{key}", f"request t_d = {t_d / 1e9:.6f} s not served: {reason}")
+
+    def _streams_passed(self, t_d: int) -> bool:
+        with self._state:
+            marks = [c.watermark_ns for c in self._cams.values()]
+        return all(m is not None and m >= t_d for m in marks)
+
+    def _work(self) -> None:
+        if self.cfg.warm_up:
+            self._warm_up()
+        self._ready.set()
+        self.log.info("ready to serve requests")
+        while not self._stop.is_set():
+            with self._cv:
+                if not self._requests:
+                    self._cv.wait(timeout=0.1)
+                    continue
+                t_d, source, wall = self._requests.popleft()
+            try:
+                self._serve(t_d, source, wall)
+            except Exception as exc:  # one bad request must never stop the service
+                self.counters.add("inference_errors")
+                self.log.error(f"request t_d = {t_d} failed: {exc!r}")
+
+    def _warm_up(self) -> None:
+        """One tiny request through the configured pipeline: loads every numba kernel from the cache (or
+        compiles it) before the first real request, so its latency is the steady-state one."""
+        t0 = time.perf_counter()
+        try:
+            h, w = 48, 256
+            rng = np.random.default_rng(0)
+            n = 4000
+            x = rng.integers(8, w - 8, n)
+            y = rng.integers(0, h, n)
+            t = np.sort(rng.integers(0, 10_000_000, n))
+            p = rng.integers(0, 2, n)
+            left = Events(x=x, y=y, t=t, p=p)
+            right = Events(x=np.maximum(x - 4, 0), y=y, t=t, p=p)
+            hints = np.zeros((h, w), np.float32)
+            hints[::6, 20::10] = 4.0
+            pipeline = FusionPipeline(self.fusion_config, h, w, self.backbone, bth_config=self.bth_config,
+                                      vsh_config=self.vsh_config)
+            pipeline.run(left, right, HintMap(disparity=hints, t_z=9_000_000), 10_000_000)
+        except Exception as exc:
+            self.log.warning(f"warm-up failed (requests will compile on first use): {exc!r}")
+            return
+        self.log.info(f"warm-up done in {time.perf_counter() - t0:.2f} s")
+
+    def _serve(self, t_d: int, source: str, wall: float) -> None:
+        deadline = wall + self.cfg.wait_for_events_ms / 1e3
+        while not self._stop.is_set() and not self._streams_passed(t_d):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            with self._ingested:
+                self._ingested.wait(timeout=min(remaining, 0.02))
+        with self._state:
+            pipeline, calib = self._pipeline, self._calibration
+            if pipeline is None:
+                missing = [s for s in ("left", "right") if s not in self._infos]
+                self._refuse(t_d, "no camera info yet" + (f" ({', '.join(missing)})" if missing else ""),
+                             "no_calibration")
+                return
+            hl, hr = self._cams["left"].history, self._cams["right"].history
+            if len(hl) == 0 or len(hr) == 0:
+                self._refuse(t_d, f"no events yet (left {len(hl)}, right {len(hr)})", "no_events")
+                return
+            marks = [c.watermark_ns for c in self._cams.values()]
+            lead = t_d - min(m for m in marks if m is not None)
+            if lead > self.cfg.max_lead_ms * 1e6:
+                self._refuse(t_d, f"t_d is {lead / 1e6:.1f} ms ahead of the newest packet", "future")
+                return
+            t0 = time.perf_counter()
+            # histories and the pipeline work in sensor time; t_d and t_z arrive in ROS time
+            t_d_sensor = int(self._sync.to_sensor(t_d))
+            oldest = max(h.span()[0] for h in (hl, hr))
+            if t_d_sensor <= oldest:
+                self._refuse(t_d, f"t_d is {(oldest - t_d_sensor) / 1e6:.1f} ms before the oldest event kept "
+                                  "(history start)", "before_history")
+                return
+            # views; the history never overwrites a slice that is still referenced
+            left = window_from_history(hl, t_d_sensor, self.fusion_config)
+            right = window_from_history(hr, t_d_sensor, self.fusion_config)
+            scan = self._scans.latest_at(t_d)
+            hints = None if scan is None else HintMap(disparity=scan.disparity,
+                                                      t_z=int(self._sync.to_sensor(scan.t_z)))
+        try:
+            result = pipeline.run(left, right, hints, t_d_sensor)
+        except RequestRejected as exc:
+            self._refuse(t_d, str(exc), "rejected")
+            return
+        t1 = time.perf_counter()
+        if result.fallback_reason:
+            self._problem("fallbacks", f"t_d = {t_d / 1e9:.6f} s served without LiDAR ({self.fusion_config.method} "
+                                       f"→ none): {result.fallback_reason}")
+        self._publish(result, calib, t_d)
+        done = time.monotonic()
+        self.counters.add("requests_served")
+        self.inference_ms.add((t1 - t0) * 1e3)
+        self.latency_ms.add((done - wall) * 1e3)
+        now = self.get_clock().now().nanoseconds
+        self.lag_ms.add((now - t_d) / 1e6)
+        self._last_served = {"t_d": t_d, "method": result.method_applied, "scan_age_ns": result.scan_age_ns,
+                             "events": (result.events_left, result.events_right), "source": source}
+
+    def _publish(self, result, calib, t_d: int) -> None:
+        frame = self.cfg.frame_id or (self._infos["left"].header.frame_id if "left" in self._infos else "")
+        disparity = result.disparity
+        msg = make_disparity_image(disparity, stamp_ns=t_d, frame_id=frame, focal=calib.focal,
+                                   baseline=calib.baseline, max_disparity=float(self.backbone.max_disparity))
+        self._pub_disp.publish(msg)
+        self._pub_image.publish(msg.image)
+        if self._pub_color.get_subscription_count() > 0:
+            rgb = colorize_disparity(disparity, float(self.backbone.max_disparity))
+            self._pub_color.publish(array_to_image(rgb, encoding="rgb8", stamp_ns=t_d, frame_id=frame))
+
+    # ------------------------------------------------------------------------------------------- diagnostics
+    def _publish_diagnostics(self) -> None:
+        now_wall = time.monotonic()
+        elapsed = max(1e-6, now_wall - self._diag_wall)
+        self._diag_wall = now_wall
+        counters = self.counters.snapshot()
+        values: list[tuple[str, str]] = []
+        level = DiagnosticStatus.OK
+        problems = []
+        with self._state:
+            for side, cam in self._cams.items():
+                h = cam.history
+                counts = _history_counts(h)
+                bounds = h.span()
+                span = (bounds[1] - bounds[0]) / 1e9 if bounds else 0.0
+                values += [(f"event_rate_{side}_ev_per_s", f"{cam.events_since / elapsed:.0f}"),
+                           (f"packet_rate_{side}_hz", f"{cam.packets_since / elapsed:.1f}"),
+                           (f"history_events_{side}", str(len(h))),
+                           (f"history_span_{side}_s", f"{span:.3f}"),
+                           (f"late_events_dropped_{side}", str(counts["dropped"])),
+                           (f"late_events_inserted_{side}", str(counts["late"])),
+                           (f"evicted_events_{side}", str(counts["evicted"]))]
+                cam.events_since = cam.packets_since = 0
+            scan = self._scans.latest_at(2**62) if len(self._scans) else None
+        now = self.get_clock().now().nanoseconds
+        scan_age = (now - scan.t_z) / 1e6 if scan is not None else float("nan")
+        for name, stats in (("request_latency_ms", self.latency_ms), ("inference_ms", self.inference_ms),
+                            ("request_lag_ms", self.lag_ms)):
+            last, p50, p99 = stats.summary()
+            values += [(f"{name}_last", f"{last:.1f}"), (f"{name}_p50", f"{p50:.1f}"), (f"{name}_p99", f"{p99:.1f}")]
+        values.append(("scan_age_ms", f"{scan_age:.1f}"))
+        if self._last_served:
+            age = self._last_served["scan_age_ns"]
+            values += [("last_method_applied", self._last_served["method"]),
+                       ("last_scan_age_ms", "nan" if age is None else f"{age / 1e6:.1f}")]
+        for key in sorted(counters):
+            values.append((key, str(counters[key])))
+        for key in ("unknown_encoding", "truncated_payload", "resolution_mismatch", "seq_gaps", "bad_clouds",
+                    "non_finite_points", "non_finite_hints", "unsupported_words", "decode_errors", "fallbacks",
+                    "requests_refused", "time_resets", "inference_errors"):
+            if counters.get(key, 0) > self._last_counts.get(key, 0):
+                problems.append(key)
+        self._last_counts = counters
+        if problems:
+            level = DiagnosticStatus.WARN
+        if not self._ready.is_set():
+            problems.insert(0, "warming up")
+        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: fusion", hardware_id=self.get_name(),
+                                  message=("problems since last report: " + ", ".join(problems)) if problems
+                                  else "serving",
+                                  values=[KeyValue(key=k, value=v) for k, v in values])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(array)
+
+    _last_counts: dict = {}
+
+    # ------------------------------------------------------------------------------------------- shutdown
+    def close(self) -> None:
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        self._worker.join(timeout=10.0)
+        c = self.counters.snapshot()
+        print(f"[fusion_node] served {c.get('requests_served', 0)} requests, refused {c.get('requests_refused', 0)}, "
+              f"fallbacks {c.get('fallbacks', 0)}", flush=True)
+
+
+def main(args=None) -> int:
+    return run(FusionNode, args, num_threads=4)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
