@@ -252,3 +252,21 @@ def test_dispatcher_routes_every_source(capsys, tmp_path):
 def test_progress_bar_runs(dsec, tmp_path):
     summary = convert_dsec.convert(dsec.path, tmp_path / "p", progress=True)
     assert summary["events"]["left"] > 0
+
+
+def test_long_recording_across_evt3_time_wraps_and_a_long_gap(tmp_path, rng):
+    """evt3 keeps a 24-bit µs counter (16.78 s): 40 s of events, with a 22 s silence, still come back exact."""
+    fx = make_dsec_sequence(tmp_path / "long", num_events=300, num_frames=2, with_hints=False)
+    for side in ("left", "right"):
+        t = np.sort(rng.integers(0, 40_000_000, 3000))
+        t = t[(t < 5_000_000) | (t > 27_000_000)]
+        n = t.size
+        write_dsec_events_h5(fx.path / "events" / side / "events.h5", rng.integers(0, 64, n), rng.integers(0, 48, n),
+                             t, rng.integers(0, 2, n), fx.t_offset_us[side])
+    out = tmp_path / "long_bag"
+    convert_dsec.convert(fx.path, out, lidar="none")
+    with DsecSequence(fx.path) as seq, open_recording(out) as rec:
+        for side in ("left", "right"):
+            expect = _all_rectified(seq, side)
+            assert int(expect.t[-1] - expect.t[0]) > 35 * 10**9
+            assert rec.events(side).equals(expect)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..events import Events
+from ..jit import kernel
 
 
 def rectified_coordinates(events: Events, rectify_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -26,17 +27,41 @@ def rectified_coordinates(events: Events, rectify_map: np.ndarray) -> tuple[np.n
     return xy[:, 0].astype(np.float32, copy=False), xy[:, 1].astype(np.float32, copy=False)
 
 
+@kernel
+def _rectify_lookup(x, y, rmap, width, height, out_x, out_y, keep):
+    n_kept = 0
+    for i in range(x.shape[0]):
+        xr = rmap[y[i], x[i], 0]
+        yr = rmap[y[i], x[i], 1]
+        inside = xr >= 0.0 and xr < width and yr >= 0.0 and yr < height
+        keep[i] = inside
+        if inside:
+            out_x[n_kept] = np.uint16(xr)  # truncation = floor for xr >= 0
+            out_y[n_kept] = np.uint16(yr)
+            n_kept += 1
+    return n_kept
+
+
 def rectify_events(events: Events, rectify_map: np.ndarray, width: int, height: int) -> Events:
     """Events moved to rectified pixel coordinates, as eventvppstereo does (and the paper's numbers use).
 
     Events whose rectified position falls outside ``0 <= x < width``, ``0 <= y < height`` are dropped; the kept
     float coordinates are truncated to integers (= floor, since they are >= 0). Time and polarity are unchanged.
     """
-    if len(events) == 0:
+    n = len(events)
+    if n == 0:
         return events
-    xr, yr = rectified_coordinates(events, rectify_map)
-    keep = (xr >= 0) & (xr < width) & (yr >= 0) & (yr < height)
-    return Events(x=xr[keep].astype(np.uint16), y=yr[keep].astype(np.uint16), t=events.t[keep], p=events.p[keep])
+    rmap = np.ascontiguousarray(rectify_map, dtype=np.float32)
+    h, w = rmap.shape[:2]
+    if int(events.x.max()) >= w or int(events.y.max()) >= h:
+        raise ValueError(f"events outside the {w}x{h} rectify map")
+    out_x = np.empty(n, np.uint16)
+    out_y = np.empty(n, np.uint16)
+    keep = np.empty(n, np.bool_)
+    m = _rectify_lookup(events.x, events.y, rmap, np.float32(width), np.float32(height), out_x, out_y, keep)
+    if m == n:
+        return Events(x=out_x, y=out_y, t=events.t, p=events.p)
+    return Events(x=out_x[:m], y=out_y[:m], t=events.t[keep], p=events.p[keep])
 
 
 def forward_rectify_map(K: np.ndarray, D: np.ndarray, R: np.ndarray, P: np.ndarray, width: int, height: int,
