@@ -67,13 +67,16 @@ class Triggers:
 
     @classmethod
     def empty(cls) -> "Triggers":
-        return cls(t=np.empty(0, np.int64), edge=np.empty(0, np.uint8), id=np.empty(0, np.uint8))
+        return _NO_TRIGGERS
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
 
     def __repr__(self) -> str:
         return f"Triggers(n={len(self)})"
+
+
+_NO_TRIGGERS = Triggers(t=np.empty(0, np.int64), edge=np.empty(0, np.uint8), id=np.empty(0, np.uint8))
 
 
 def concatenate_triggers(batches) -> Triggers:
@@ -181,18 +184,23 @@ def as_byte_array(payload) -> np.ndarray:
     raise CodecError(f"payload must be bytes or a uint8 numpy array, got {type(payload).__name__}")
 
 
+_BIG_ENDIAN_HOST = sys.byteorder == "big"
+
+
 def word_view(payload: np.ndarray, word_size: int, dtype) -> np.ndarray:
     """The complete little-endian words of a byte payload as an aligned native array.
 
     A trailing partial word is left out (the caller counts it). The bytes are copied only when the payload is
-    not aligned to ``word_size`` (numba and numpy need aligned words).
+    not contiguous or not aligned to ``word_size`` (numba needs aligned words).
     """
-    n_words = payload.shape[0] // word_size
-    body = payload[: n_words * word_size]
-    if not body.flags.c_contiguous or body.ctypes.data % word_size:
-        body = body.copy()  # fresh numpy buffers are at least 16-byte aligned
+    n = payload.shape[0]
+    body = payload if n % word_size == 0 else payload[: n - n % word_size]
+    if not body.flags.c_contiguous:
+        body = np.ascontiguousarray(body)
     words = body.view(dtype)
-    if sys.byteorder == "big":  # the wire format is little-endian (upstream reinterpret_casts on x86)
+    if not words.flags.aligned:
+        words = body.copy().view(dtype)  # fresh numpy buffers are at least 16-byte aligned
+    if _BIG_ENDIAN_HOST:  # the wire format is little-endian (upstream reinterpret_casts on x86)
         words = words.byteswap()
     return words
 

@@ -43,7 +43,8 @@ import numpy as np
 
 from levstereo_core.codecs.base import (
     C_EVENTS, C_JITTER, C_OUT_OF_RANGE, C_STARTUP, C_TRAILING, C_TRIGGERS, C_UNSUPPORTED, C_WRAPS, N_COUNTERS,
-    DecodeUntilResult, DecoderStats, EncodeError, EncodedPacket, MalformedPayloadError, Triggers, add_counters,
+    DecodeUntilResult, DecoderStats, EncodeError, EncodedPacket, MalformedPayloadError, Triggers, _NO_TRIGGERS,
+    add_counters,
     as_byte_array, word_view,
 )
 from levstereo_core.events import Events
@@ -98,7 +99,7 @@ _UNSUPPORTED = 2
 
 # ---------------------------------------------------------------------------------------------- kernels
 @kernel
-def _upper_bounds(words):
+def _upper_bounds(words, events_in_word):
     """Upper bounds on the CD events (ADDR_X + set vector bits) and trigger events in ``words``.
 
     Branch-free: one 64 Ki-entry table lookup per word (the word's event count) and one compare.
@@ -107,7 +108,7 @@ def _upper_bounds(words):
     trig = 0
     for i in range(words.shape[0]):
         w = words[i]
-        cd += np.int64(_EVENTS_IN_WORD[w])
+        cd += np.int64(events_in_word[w])
         trig += np.int64((w >> 12) == EXT_TRIGGER)
     return cd, trig
 
@@ -346,36 +347,47 @@ class Evt3Decoder:
 
     def _run(self, payloads: list[np.ndarray], limit: int | None):
         """Decode ``payloads`` in order into one output; returns (events, triggers, status, stop word index)."""
-        for data in payloads:
-            self._check_length(data.shape[0])  # strict: refuse before decoding anything
+        strict = self.strict
+        if strict:
+            for data in payloads:
+                self._check_length(data.shape[0])  # refuse before decoding anything
         words = [word_view(data, WORD_BYTES, np.uint16) for data in payloads]
-        bounds = [_upper_bounds(w) if w.shape[0] else (0, 0) for w in words]
-        n_cd = sum(int(b[0]) for b in bounds)
-        n_trig = sum(int(b[1]) for b in bounds)
+        n_cd = n_trig = 0
+        for w in words:
+            if w.shape[0]:
+                a, b = _upper_bounds(w, _EVENTS_IN_WORD)
+                n_cd += a
+                n_trig += b
         out = (np.empty(n_cd, np.uint16), np.empty(n_cd, np.uint16), np.empty(n_cd, np.int64),
                np.empty(n_cd, np.int8))
-        trig = (np.empty(n_trig, np.int64), np.empty(n_trig, np.uint8), np.empty(n_trig, np.uint8))
+        if n_trig:
+            trig = (np.empty(n_trig, np.int64), np.empty(n_trig, np.uint8), np.empty(n_trig, np.uint8))
+        else:  # nothing is written to them
+            trig = (_NO_TRIGGERS.t, _NO_TRIGGERS.edge, _NO_TRIGGERS.id)
         counters = np.zeros(N_COUNTERS, np.int64)
         use_limit = limit is not None
         lim = np.int64(min(limit, 2**63 - 1)) if use_limit else np.int64(0)
         n = nt = 0
         status = stop = 0
+        stats = self.stats
+        trailing = 0
         for data, w in zip(payloads, words):
-            self.stats.packets += 1
-            self.stats.bytes += data.shape[0]
-            counters[C_TRAILING] += data.shape[0] % WORD_BYTES
+            n_bytes = data.shape[0]
+            stats.packets += 1
+            stats.bytes += n_bytes
+            trailing += n_bytes & 1
             if w.shape[0] == 0:
                 continue
-            n, nt, status, stop = _decode(w, self._state, self.width, self.height, use_limit, lim, self.strict,
+            n, nt, status, stop = _decode(w, self._state, self.width, self.height, use_limit, lim, strict,
                                           *out, n, *trig, nt, counters)
             if status == _UNSUPPORTED:
                 break
-        add_counters(self.stats, counters)
-        n, nt = int(n), int(nt)
+        counters[C_TRAILING] = trailing
+        add_counters(stats, counters)
         if n < n_cd // 2:  # do not pin a much larger buffer behind small views
             out = tuple(a[:n].copy() for a in out)
         events = Events(x=out[0][:n], y=out[1][:n], t=out[2][:n], p=out[3][:n])
-        triggers = Triggers(t=trig[0][:nt], edge=trig[1][:nt], id=trig[2][:nt])
+        triggers = Triggers(t=trig[0][:nt], edge=trig[1][:nt], id=trig[2][:nt]) if nt else _NO_TRIGGERS
         if status == _UNSUPPORTED:
             word = int(w[stop])
             raise MalformedPayloadError(

@@ -5,8 +5,8 @@ Word layout (``event_encodings_spec.md`` §2): bits 0–31 ``dt`` (ns, unsigned)
 
 Decoder (:class:`MonoDecoder`, made by ``make_decoder("mono", width, height)``):
 
-* stateless per word: one branch-free single-threaded pass (every word is written, the output index only
-  advances for in-range events). A ``prange`` version over chunks was measured slower on the 2-core target
+* stateless per word: per packet a vectorisable check that every event is inside the sensor, then a
+  straight copy loop (or, when some are outside, a branch-free compacting loop); single-threaded. A ``prange`` version over chunks was measured slower on the 2-core target
   machine — the pass is memory-bound and the worker threads wait for the scheduler when other processes load
   the cores — so the kernel is serial. ``decode_packets`` decodes many packets into one preallocated output;
 * **out-of-range events are dropped and counted** (``stats.out_of_range``). Upstream emits every word
@@ -51,31 +51,44 @@ _ONE = np.uint64(1)
 
 # ---------------------------------------------------------------------------------------------- kernels
 @kernel
-def _fill_range(words, lo, hi, starts, time_bases, pk, width, height, o, out_x, out_y, out_t, out_p):
-    """Decode words ``lo..hi`` (packet ``pk`` holds word ``lo``) into the output from index ``o`` on.
-
-    Out-of-range words are skipped; returns the output index after the last written event.
-    """
+def _all_inside(words, width, height):
+    """True if every word's (x, y) lies inside the sensor (a vectorisable reduction)."""
     w16 = np.uint64(width)
     h16 = np.uint64(height)
-    n_packets = time_bases.shape[0]
-    while pk < n_packets - 1 and starts[pk + 1] <= lo:  # skip empty packets
-        pk += 1
-    next_start = starts[pk + 1]
-    base = time_bases[pk]
-    for i in range(lo, hi):
-        while i >= next_start:
-            pk += 1
-            next_start = starts[pk + 1]
-            base = time_bases[pk]
+    bad = 0
+    for i in range(words.shape[0]):
+        v = words[i]
+        bad |= np.int64(((v >> _SHIFT_X) & _U16_MASK) >= w16) | np.int64(((v >> _SHIFT_Y) & _U15_MASK) >= h16)
+    return bad == 0
+
+
+@kernel
+def _fill(words, time_base, width, height, o, out_x, out_y, out_t, out_p):
+    """Decode ``words`` of one packet into the output from index ``o`` on; returns the index after the last
+    event written.
+
+    The common case (every event inside the sensor, checked first) is a straight vectorisable copy loop;
+    otherwise every word is written and the index advances only for in-range events (branch-free compaction).
+    """
+    n = words.shape[0]
+    if _all_inside(words, width, height):
+        for i in range(n):
+            v = words[i]
+            out_x[o + i] = np.uint16((v >> _SHIFT_X) & _U16_MASK)
+            out_y[o + i] = np.uint16((v >> _SHIFT_Y) & _U15_MASK)
+            out_t[o + i] = np.int64(time_base + (v & _U32_MASK))
+            out_p[o + i] = np.int8(v >> _SHIFT_P)
+        return o + n
+    w16 = np.uint64(width)
+    h16 = np.uint64(height)
+    for i in range(n):
         v = words[i]
         x = (v >> _SHIFT_X) & _U16_MASK
         y = (v >> _SHIFT_Y) & _U15_MASK
         out_x[o] = np.uint16(x)
         out_y[o] = np.uint16(y)
-        out_t[o] = np.int64(base + (v & _U32_MASK))
+        out_t[o] = np.int64(time_base + (v & _U32_MASK))
         out_p[o] = np.int8(v >> _SHIFT_P)
-        # branch-free compaction: an out-of-range event is overwritten by the next one
         o += np.int64((x < w16) & (y < h16))
     return o
 
@@ -102,21 +115,6 @@ def _decode_until(words, time_base, limit, width, height, out_x, out_y, out_t, o
         else:
             counters[C_OUT_OF_RANGE] += 1
     return o, -1, np.uint64(0)
-
-
-def _decode_words(words: np.ndarray, starts: np.ndarray, time_bases: np.ndarray, width: int, height: int):
-    """Decode concatenated packets; returns (events, number of out-of-range words dropped)."""
-    n = words.shape[0]
-    if n == 0:
-        return Events.empty(), 0
-    out_x = np.empty(n, np.uint16)
-    out_y = np.empty(n, np.uint16)
-    out_t = np.empty(n, np.int64)
-    out_p = np.empty(n, np.int8)
-    total = int(_fill_range(words, 0, n, starts, time_bases, 0, width, height, 0, out_x, out_y, out_t, out_p))
-    if total < n // 2:  # mostly dropped: do not pin the large buffers behind small views
-        out_x, out_y, out_t, out_p = (a[:total].copy() for a in (out_x, out_y, out_t, out_p))
-    return Events(x=out_x[:total], y=out_y[:total], t=out_t[:total], p=out_p[:total]), n - total
 
 
 def _as_time_base(time_base) -> np.uint64:
@@ -161,14 +159,7 @@ class MonoDecoder:
 
         Returns the CD events inside the sensor, ``t = time_base + dt`` (int64 ns), in word order.
         """
-        data = as_byte_array(payload)
-        trailing = self._check_length(data)
-        words = word_view(data, WORD_BYTES, np.uint64)
-        starts = np.array([0, words.shape[0]], dtype=np.int64)
-        events, dropped = _decode_words(words, starts, np.array([_as_time_base(time_base)]), self.width,
-                                        self.height)
-        self._account(1, data.shape[0], len(events), dropped, trailing)
-        return events
+        return self.decode_packets((payload,), (time_base,))
 
     def decode_with_triggers(self, payload, time_base: int) -> tuple[Events, Triggers]:
         """``decode`` plus the packet's trigger events (always empty for mono)."""
@@ -184,23 +175,28 @@ class MonoDecoder:
         bases = [_as_time_base(tb) for tb in time_bases]
         if len(bases) != len(arrays):
             raise ValueError(f"{len(arrays)} payloads but {len(bases)} time bases")
-        trailing = [self._check_length(a) for a in arrays]  # raises first when strict
+        trailing = 0
+        n_bytes = 0
+        for a in arrays:
+            trailing += self._check_length(a)  # raises first when strict
+            n_bytes += a.shape[0]
         words = [word_view(a, WORD_BYTES, np.uint64) for a in arrays]
-        total = sum(w.shape[0] for w in words)
+        total = (n_bytes - trailing) // WORD_BYTES
         out = (np.empty(total, np.uint16), np.empty(total, np.uint16), np.empty(total, np.int64),
                np.empty(total, np.int8))
         o = 0
-        starts = np.array([0, 0], dtype=np.int64)
         for w, tb in zip(words, bases):
             if w.shape[0]:
-                starts[1] = w.shape[0]
-                o = _fill_range(w, 0, w.shape[0], starts, np.array([tb]), 0, self.width, self.height, o, *out)
-        o = int(o)
-        if o < total // 2:
+                o = _fill(w, tb, self.width, self.height, o, *out)
+        if o < total // 2:  # mostly dropped: do not pin the large buffers behind small views
             out = tuple(a[:o].copy() for a in out)
-        events = Events(x=out[0][:o], y=out[1][:o], t=out[2][:o], p=out[3][:o])
-        self._account(len(arrays), sum(a.shape[0] for a in arrays), o, total - o, sum(trailing))
-        return events
+        s = self.stats
+        s.packets += len(arrays)
+        s.bytes += n_bytes
+        s.events += o
+        s.out_of_range += total - o
+        s.trailing_bytes += trailing
+        return Events(x=out[0][:o], y=out[1][:o], t=out[2][:o], p=out[3][:o])
 
     def decode_packets_with_triggers(self, payloads, time_bases) -> tuple[Events, Triggers]:
         return self.decode_packets(payloads, time_bases), Triggers.empty()
@@ -240,14 +236,6 @@ class MonoDecoder:
             self._resume = 0
         return DecodeUntilResult(events, Triggers.empty(), reached, int(next_time) if reached else None,
                                  consumed, self._resume)
-
-    def _account(self, packets: int, n_bytes: int, n_events: int, dropped: int, trailing: int) -> None:
-        s = self.stats
-        s.packets += packets
-        s.bytes += n_bytes
-        s.events += n_events
-        s.out_of_range += dropped
-        s.trailing_bytes += trailing
 
 
 # ---------------------------------------------------------------------------------------------- encoder
