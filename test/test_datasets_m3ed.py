@@ -301,3 +301,17 @@ def test_bad_ouster_metadata_and_folder_lookup(m3ed_copy, tmp_path):
     empty.mkdir()
     with pytest.raises(DatasetFormatError, match=r"expected exactly one \*_data\.h5, found 0"):
         M3edSequence.from_folder(empty)
+
+
+def test_ground_truth_file_lookup(m3ed, tmp_path):
+    with M3edSequence(m3ed.data_path) as s:  # "auto": the sibling *_depth_gt.h5
+        assert s.depth_gt_path == m3ed.depth_gt_path and s.has_ground_truth and s.num_frames == 5
+    with M3edSequence(m3ed.data_path, None) as s:
+        assert s.depth_gt_path is None and not s.has_ground_truth and s.num_frames == 0
+        with pytest.raises(DatasetFormatError, match="LiDAR scans need the poses"):
+            s.lidar_scan(0)
+    fx = make_m3ed_sequence(tmp_path, num_events=400, num_frames=3, with_depth=False, with_pose_gt=True)
+    with M3edSequence.from_folder(tmp_path) as s:  # only poses: frames and times, no depth
+        assert s.depth_gt_path == fx.pose_gt_path and s.num_frames == 3 and not s.has_ground_truth
+        with pytest.raises(DatasetFormatError, match=r"\[depth/prophesee/left\]: no ground-truth depth"):
+            s.disparity(0)

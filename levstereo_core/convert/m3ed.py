@@ -36,10 +36,7 @@ def open_sequence(path, depth_gt=None) -> M3edSequence:
     path = Path(path)
     if path.is_dir():
         return M3edSequence.from_folder(path)
-    if depth_gt is None and path.name.endswith("_data.h5"):
-        sibling = path.with_name(path.name[: -len("_data.h5")] + "_depth_gt.h5")
-        depth_gt = sibling if sibling.is_file() else None
-    return M3edSequence(path, depth_gt)
+    return M3edSequence(path, "auto" if depth_gt is None else depth_gt)
 
 
 def m3ed_source(seq: M3edSequence, *, lidar: bool = True, lidar_offset_ns: int = 0, gt: bool = True,

@@ -198,15 +198,23 @@ class M3edSequence:
 
     Args:
         data_path: the ``<seq>_data.h5`` file.
-        depth_gt_path: the ``<seq>_depth_gt.h5`` file (or a ``_pose_gt.h5`` for poses without depth), or None.
+        depth_gt_path: the ``<seq>_depth_gt.h5`` file (or a ``_pose_gt.h5`` for poses without depth); ``"auto"``
+            (default) = the sibling ``<seq>_depth_gt.h5`` (else ``<seq>_pose_gt.h5``) when present; None = no GT.
         use_ouster_sdk: decode the Ouster packets with ``ouster-sdk``; None = when it is importable.
     """
 
-    def __init__(self, data_path, depth_gt_path=None, *, use_ouster_sdk: bool | None = None):
+    def __init__(self, data_path, depth_gt_path="auto", *, use_ouster_sdk: bool | None = None):
         self.data_path = Path(data_path)
-        self.depth_gt_path = Path(depth_gt_path) if depth_gt_path is not None else None
         name = self.data_path.name
         self.name = name[: -len("_data.h5")] if name.endswith("_data.h5") else self.data_path.stem
+        if isinstance(depth_gt_path, str) and depth_gt_path == "auto":
+            depth_gt_path = None
+            for suffix in ("_depth_gt.h5", "_pose_gt.h5"):
+                cand = self.data_path.with_name(self.name + suffix)
+                if cand.is_file():
+                    depth_gt_path = cand
+                    break
+        self.depth_gt_path = Path(depth_gt_path) if depth_gt_path is not None else None
         self._data = open_h5(self.data_path, "M3ED data file (*_data.h5)")
         self._gt = None
         try:
@@ -226,11 +234,7 @@ class M3edSequence:
         data = sorted(folder.glob("*_data.h5"))
         if len(data) != 1:
             raise DatasetFormatError(folder, None, f"expected exactly one *_data.h5, found {len(data)}")
-        stem = data[0].name[: -len("_data.h5")]
-        gt = folder / f"{stem}_depth_gt.h5"
-        if not gt.is_file():
-            gt = folder / f"{stem}_pose_gt.h5"
-        return cls(data[0], gt if gt.is_file() else None, **kwargs)
+        return cls(data[0], "auto", **kwargs)
 
     # ------------------------------------------------------------------------------------------ opening
     def _open(self) -> None:
