@@ -162,8 +162,10 @@ def test_float64_gt_times_of_the_2023_release(tmp_path):
 
 
 def test_frame_selection(seq):
-    # 5 frames; skip 1 at each end, and all of them have >= 500 events before and after
-    assert seq.frame_indices(num_events=500, skip_frames=1).tolist() == [1, 2, 3]
+    # 5 frames, skip 1: the official range [1, 5 - 1] is inclusive; all have >= 500 events before them
+    assert seq.frame_indices(num_events=500, skip_frames=1).tolist() == [1, 2, 3, 4]
+    assert seq.frame_indices(num_events=500, skip_frames=2).tolist() == [2, 3]
+    assert seq.frame_indices(num_events=500, skip_frames=0).tolist() == [1, 2, 3, 4]  # frame 0: < 500 events
     assert seq.frame_indices(num_events=500, skip_frames=1, max_disparity=0.5).size == 0
     assert seq.frame_indices(num_events=5000, skip_frames=0).size == 0
 

@@ -437,11 +437,16 @@ class M3edSequence:
 
     def frame_indices(self, *, num_events: int = DEFAULT_NUM_EVENTS, skip_frames: int = DEFAULT_SKIP_FRAMES,
                       max_disparity: float | None = DEFAULT_MAX_DISPARITY) -> np.ndarray:
-        """Frames of eventvppstereo's M3ED protocol: not among the first/last ``skip_frames``, ``t_d`` inside both
-        cameras' valid SBN range, and GT max disparity ``<= max_disparity`` (None: no disparity check)."""
+        """Frames of eventvppstereo's M3ED protocol: indices ``skip_frames … G − skip_frames`` (the official upper
+        bound is inclusive, so one more frame is kept at the end than at the start is skipped), ``t_d`` inside both
+        cameras' valid SBN range, and GT max disparity ``<= max_disparity`` (None: no disparity check).
+
+        eventvppstereo also drops frames whose LiDAR-vs-GT MAE (computed by its own converter) exceeds 0.1 m; the
+        raw files carry no such value, so that filter is not applied here.
+        """
         ts = self.timestamps_ns
         keep = np.zeros(ts.size, bool)
-        keep[skip_frames: ts.size - skip_frames] = True
+        keep[skip_frames: max(ts.size - skip_frames + 1, skip_frames)] = True
         for side in SIDES:
             s = self.event_stream(side)
             if s.n <= num_events:
