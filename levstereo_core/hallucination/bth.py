@@ -36,11 +36,17 @@ Where we differ from the official code (intentionally, the paper's intent):
 
 Speed by design: hints are extracted once, occlusion is tested on the hint list, all fictitious events of all
 slots are generated in one numba pass directly into slot order (a counting sort: slot times are increasing),
-and each stream gets ONE O(N + M) merge made of B + 1 contiguous copies (binary search per slot). There is no
-fused "stack from merged stream" path: the materialised merge is already memory-bandwidth bound.
+and each stream gets ONE O(N + M) merge made of B + 1 contiguous copies (binary search per slot) with the
+sortedness check fused into the timestamp copy. The two merges are independent and memory-bound, so for large
+streams the right one runs on a second core (the kernels release the GIL), and the output buffers are recycled
+(``_pool``) so the merge does not pay a page fault per 4 KiB of output. There is no fused "stack from merged
+stream" path: the materialised merge is already memory-bandwidth bound, and a fused path would have to be
+written once per representation.
 """
 from __future__ import annotations
 
+import concurrent.futures
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -177,8 +183,6 @@ def _repeated_times(config: BTHConfig, t_z: int | None, left: Events, right: Eve
         hi = min(t_plus, max(int(t_z), t_minus))
     times = slot_times(t_minus, hi, config.num_slots, official=config.official_timing,
                        shift_ns=config.official_shift_ns)
-    if config.official_timing and hi != t_plus:
-        times[-1] = hi
     return times, t_minus, t_plus
 
 
@@ -346,6 +350,11 @@ def _unpack_hints(hints, t_z):
 
 
 
+_PARALLEL_MIN_EVENTS = 200_000
+_MERGE_THREAD = (concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="bth-merge")
+                 if (os.cpu_count() or 1) > 1 else None)
+
+
 def _merge_stream(real: Events, fake, slot_t, slot_off, drop: int, side: str) -> Events:
     fx, fy, ft, fp = fake
     start = min(int(drop), len(real))
@@ -440,6 +449,13 @@ def bth(left: Events, right: Events, hints, *, t_z: int | None = None, config: B
                       off_l[:-1].copy(), off_r[:-1].copy(), *fake_l, *fake_r)
 
     keep_total = config.count_mode == "keep_total"
-    out_left = _merge_stream(left, fake_l, times, off_l, m_l if keep_total else 0, "left")
-    out_right = _merge_stream(right, fake_r, times, off_r, m_r if keep_total else 0, "right")
+    drop_l, drop_r = (m_l, m_r) if keep_total else (0, 0)
+    if _MERGE_THREAD is not None and len(left) + len(right) >= _PARALLEL_MIN_EVENTS:
+        # the merges are memory-bound and independent: the right one runs on a second core (nogil kernel)
+        future = _MERGE_THREAD.submit(_merge_stream, right, fake_r, times, off_r, drop_r, "right")
+        out_left = _merge_stream(left, fake_l, times, off_l, drop_l, "left")
+        out_right = future.result()
+    else:
+        out_left = _merge_stream(left, fake_l, times, off_l, drop_l, "left")
+        out_right = _merge_stream(right, fake_r, times, off_r, drop_r, "right")
     return out_left, out_right
