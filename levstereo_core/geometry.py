@@ -190,6 +190,14 @@ def project_scan(points_xyz, calibration: StereoCalibration, t_z: int) -> HintMa
 
 # ---------------------------------------------------------------------------------------------- hint points
 @kernel
+def _count_nonzero_words(words):
+    n = 0
+    for w in range(words.shape[0]):
+        n += words[w] != 0  # branch-free: vectorises
+    return n
+
+
+@kernel
 def _collect_hints(flat, words, width, xs, ys, ds):
     """One row-major pass over the map; ``words`` views pairs of pixels as uint64 so that the (mostly zero)
     empty pixels are skipped two at a time. Returns the number of hints written."""
@@ -228,11 +236,14 @@ def hint_points(disparity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
         words = flat[: 2 * (flat.shape[0] // 2)].view(np.uint64)
     else:
         words = np.empty(0, dtype=np.uint64)
-    cap = flat.shape[0]
+    # an upper bound first (2 per non-zero pixel pair, plus the unpaired tail) keeps the buffers small
+    cap = 2 * _count_nonzero_words(words) + (flat.shape[0] - 2 * words.shape[0])
     xs = np.empty(cap, dtype=np.int32)
     ys = np.empty(cap, dtype=np.int32)
     ds = np.empty(cap, dtype=np.float32)
     n = _collect_hints(flat, words, disparity.shape[1], xs, ys, ds)
+    if n == cap:
+        return xs, ys, ds
     return xs[:n].copy(), ys[:n].copy(), ds[:n].copy()
 
 
