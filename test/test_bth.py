@@ -287,7 +287,7 @@ def test_keep_total_hintmap_and_errors(rng):
 
 
 # ------------------------------------------------------------------------------ slow official-style reference
-def _reference_repeated(left, right, hints, cfg, seed):
+def _reference_repeated(left, right, hints, cfg, seed, official=False):
     """The official h-mdes loop: for each slot, scan the hints and insert that slot's block into the current
     arrays (at the sorted position), drawing slots then polarities as the implementation does."""
     rng = np.random.default_rng(seed)
@@ -295,7 +295,13 @@ def _reference_repeated(left, right, hints, cfg, seed):
     B = cfg.num_slots
     slots = rng.integers(0, B, size=len(xs), dtype=np.int64)
     pol = rng.integers(0, 2, size=(len(xs), 1, 9), dtype=np.int8)
-    times = slot_times(*window(left, right), B)
+    t_minus, t_plus = window(left, right)
+    length = t_plus - t_minus
+    if official:  # the official h-mdes loop: slots 0..B-2 at round(frac·len) + t− − 1 µs, the last at t+
+        times = [int(round((2 ** (b + 1) - 1) / 2 ** (b + 1) * length)) + t_minus - 1000 for b in range(B - 1)]
+        times.append(t_plus)
+    else:
+        times = slot_times(t_minus, t_plus, B)
     streams = [left, right]
     for b in range(B):
         blocks = ([], [])
@@ -324,15 +330,27 @@ def _reference_repeated(left, right, hints, cfg, seed):
     return streams
 
 
-def test_equals_slot_by_slot_reference(rng):
+@pytest.mark.parametrize("official", [False, True])
+def test_equals_slot_by_slot_reference(rng, official):
     left, right = _stream(rng, 4000, 0, 3_000_000), _stream(rng, 4000, 500, 2_999_000)
     hints = np.zeros((H, W), np.float32)
     idx = rng.choice(H * W, 150, replace=False)
     hints.reshape(-1)[idx] = rng.uniform(0.5, 30, 150).astype(np.float32)
-    cfg = BTHConfig(mask_occlusions=False)
-    ref_l, ref_r = _reference_repeated(left, right, hints, cfg, seed=3)
+    cfg = BTHConfig(mask_occlusions=False, official_timing=official)
+    ref_l, ref_r = _reference_repeated(left, right, hints, cfg, seed=3, official=official)
     out_l, out_r = bth(left, right, hints, t_z=0, config=cfg, rng=np.random.default_rng(3))
     assert out_l.equals(ref_l) and out_r.equals(ref_r)
+
+
+def test_copies_range(rng):
+    left, right = _odd_stream(rng, 100, 0, 1_000_000), _odd_stream(rng, 100, 0, 1_000_000)
+    hints = np.zeros((H, W), np.float32)
+    hints[5:35:4, 25:60:4] = 6.0  # 8 × 9 = 72 interior points
+    cfg = BTHConfig(mode="single", mask_occlusions=False, patch_size=1, copies=1, copies_max=3)
+    fl = _split(bth(left, right, hints, t_z=10, config=cfg, rng=np.random.default_rng(4))[0], left)[0]
+    key = fl.y.astype(np.int64) * W + fl.x
+    counts = np.unique(key, return_counts=True)[1]
+    assert len(counts) == 72 and set(counts.tolist()) == {1, 2, 3}
 
 
 def test_outputs_kept_by_the_caller_are_never_overwritten(rng):
