@@ -5,3 +5,18 @@ Modules: ``concentration`` (ConcentrationNet), ``deform_conv`` (modulated deform
 (StereoDRNet refinement), ``sparse_conv`` (the Concat LiDAR branch), ``stereo_net`` (the whole
 ``EventStereoMatchingNetwork``) and ``loss`` (the multi-scale training loss).
 """
+
+from levstereo_core.nn.concentration import ConcentrationNet
+from levstereo_core.nn.deform_conv import DeformConv2d, modulated_deform_conv2d
+from levstereo_core.nn.loss import multiscale_disparity_loss
+from levstereo_core.nn.stereo_net import FUSIONS, EventStereoMatchingNetwork, StereoMatchingNetwork
+
+__all__ = [
+    "ConcentrationNet",
+    "DeformConv2d",
+    "modulated_deform_conv2d",
+    "multiscale_disparity_loss",
+    "FUSIONS",
+    "EventStereoMatchingNetwork",
+    "StereoMatchingNetwork",
+]
