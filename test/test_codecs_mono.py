@@ -125,3 +125,17 @@ def test_encoder_rejects_unrepresentable_events():
         enc.encode(Events(x=np.array([1]), y=np.array([0]), t=np.array([-1]), p=np.array([0])))
     with pytest.raises(EncodeError, match="15 bits"):
         make_encoder("mono", 64, 2**15 + 1)
+
+
+def test_payload_types_from_ros_clients():
+    import array
+
+    raw = payload(word(9, 3, 4, 1))
+    expect = [(9, 3, 4, 1)]
+    for data in (array.array("B", raw), memoryview(raw), list(raw), np.frombuffer(raw, np.uint8)):
+        assert rows(make_decoder("mono", 64, 64).decode(data, 0)) == expect
+    assert len(make_decoder("mono", 64, 64).decode([], 0)) == 0
+    with pytest.raises(ValueError, match="0..255"):
+        make_decoder("mono", 64, 64).decode([1, 300], 0)
+    with pytest.raises(ValueError, match="bytes-like"):
+        make_decoder("mono", 64, 64).decode(12, 0)

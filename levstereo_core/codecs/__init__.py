@@ -24,6 +24,10 @@ Decoder interface (both :class:`~levstereo_core.codecs.mono.MonoDecoder` and
 ``decode_packets_with_triggers(...)``, ``decode_until(payload, time_base, until_ns) -> DecodeUntilResult``,
 ``reset()``, ``resume_offset``, ``stats: DecoderStats``, ``strict``, ``width``, ``height``, ``encoding``.
 
+Payloads may be ``bytes``, ``bytearray``, ``memoryview``, ``array.array('B')`` (rclpy's ``uint8[]``), a uint8
+numpy array (rosbags) or a list of ints. A decoder or encoder holds the state of one stream and is not
+thread-safe: use each from one thread at a time (kernels release the GIL, so two streams decode in parallel).
+
 Bad input never crashes: CD events outside the sensor are dropped and counted; incomplete trailing words
 and unsupported evt3 words are skipped and counted (``strict=False``, the default) or raise
 :class:`MalformedPayloadError` (``strict=True``). An unknown encoding (e.g. ``libcaer``, which this core

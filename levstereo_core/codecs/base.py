@@ -172,16 +172,27 @@ class EncodedPacket(NamedTuple):
 
 
 def as_byte_array(payload) -> np.ndarray:
-    """A 1-D uint8 view of ``payload`` (bytes, bytearray, memoryview or a uint8 array; no copy when possible)."""
+    """A 1-D uint8 view of ``payload`` without copying where possible.
+
+    Accepts a uint8 numpy array (rosbags), anything with the buffer protocol (``bytes``, ``bytearray``,
+    ``memoryview``, the ``array.array('B')`` that rclpy uses for ``uint8[]``) or a list of ints 0..255.
+    """
     if isinstance(payload, np.ndarray):
         if payload.dtype != np.uint8:
             raise CodecError(f"payload array must have dtype uint8, got {payload.dtype}")
-        if payload.ndim != 1:
-            payload = payload.reshape(-1)
-        return payload
-    if isinstance(payload, (bytes, bytearray, memoryview)):
+        return payload if payload.ndim == 1 else payload.reshape(-1)
+    try:
         return np.frombuffer(payload, dtype=np.uint8)
-    raise CodecError(f"payload must be bytes or a uint8 numpy array, got {type(payload).__name__}")
+    except TypeError:
+        pass
+    if isinstance(payload, (list, tuple)):
+        arr = np.asarray(payload)
+        if arr.size == 0:
+            return np.empty(0, np.uint8)
+        if arr.ndim == 1 and np.issubdtype(arr.dtype, np.integer) and arr.min() >= 0 and arr.max() <= 255:
+            return arr.astype(np.uint8)
+        raise CodecError("a payload list must hold integers 0..255")
+    raise CodecError(f"payload must be bytes-like or a uint8 numpy array, got {type(payload).__name__}")
 
 
 _BIG_ENDIAN_HOST = sys.byteorder == "big"
