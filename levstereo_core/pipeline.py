@@ -98,7 +98,9 @@ class FusionPipeline:
     Args:
         config: what to do per request.
         height, width: sensor size of the rectified pair.
-        backbone: an object with ``predict(left_stack, right_stack, hints=None)`` (see ``levstereo_core.backbones``).
+        backbone: an object with ``predict(left_stack, right_stack, hints=None)`` (see ``levstereo_core.backbones``),
+            or None for training data preparation (``prepare`` only). A backbone with its own trainable
+            Concentration net (``has_concentration_net``) receives the 12-channel MDES stack instead.
         bth_config, vsh_config, representation_params: per-stage settings (None = paper defaults).
     """
 
@@ -132,15 +134,21 @@ class FusionPipeline:
     def build_stack(self, events: Events) -> np.ndarray:
         from levstereo_core import representations
 
-        return representations.build(self._stack_name(), events, self.height, self.width, **self.representation_params)
+        if self.config.representation == "concentration":
+            cfg = representations.make_config("concentration", **self.representation_params)
+            return representations.build("mdes", events, self.height, self.width, stack_size=cfg.stack_size)
+        return representations.build(self.config.representation, events, self.height, self.width,
+                                     **self.representation_params)
 
     def finish_stack(self, stack: np.ndarray) -> np.ndarray:
-        """Turn the (possibly hallucinated) input stack into the backbone's input."""
+        """Turn the (possibly hallucinated) input stack into the backbone's input (Concentration: MDES → net)."""
         if self.config.representation != "concentration":
             return stack
+        from levstereo_core import representations
         from levstereo_core.representations import concentration
 
-        return concentration.concentrate(stack, **self.representation_params)
+        cfg = representations.make_config("concentration", **self.representation_params)
+        return concentration.concentrate(stack, concentration.get_net(cfg), cfg.padded_height, cfg.padded_width)
 
     def scan_usable(self, hints, t_d: int) -> tuple[bool, int | None, str]:
         """Whether a hint map may be used for a request at t_d: (usable, age_ns, reason if not)."""
@@ -156,20 +164,18 @@ class FusionPipeline:
         return True, age, ""
 
     # ------------------------------------------------------------------------------------------- request
-    def run(self, left: Events, right: Events, hints, t_d: int, *, keep_stacks: bool = False) -> FusionResult:
-        """Serve one request from the two event windows (already sliced for t_d) and the latest hint map.
+    def prepare(self, left: Events, right: Events, hints, t_d: int) -> "PreparedInputs":
+        """Everything before the backbone: crop, BTH, stacks, VSH, Concentration; the backbone's inputs.
 
         ``hints`` is a ``levstereo_core.geometry.HintMap`` (disparity (H,W) float32 + t_z) or None.
-        Raises :class:`RequestRejected` when there are no events to match.
+        Raises :class:`RequestRejected` when there are no events to match. Training data loaders call this
+        directly, so a trained model sees exactly what the online node feeds it.
         """
         from levstereo_core import hallucination
 
         cfg = self.config
-        timings: dict[str, float] = {}
         if len(left) == 0 or len(right) == 0:
-            raise RequestRejected(
-                f"no events before t_d={t_d} ns (left {len(left)}, right {len(right)})"
-            )
+            raise RequestRejected(f"no events before t_d={t_d} ns (left {len(left)}, right {len(right)})")
         if cfg.crop_common_range:
             left, right = crop_to_common_range(left, right)
         result = FusionResult(t_d=int(t_d), disparity=None, method_requested=cfg.method, method_applied="none")
@@ -192,22 +198,42 @@ class FusionPipeline:
         if method in STACK_METHODS:
             left_stack, right_stack = hallucination.vsh(left_stack, right_stack, hints.disparity,
                                                         config=self.vsh_config, rng=self._rng)
-        left_stack = self.finish_stack(left_stack)
-        right_stack = self.finish_stack(right_stack)
         t3 = time.perf_counter()
-        backbone_hints = hints.disparity if method in BACKBONE_METHODS else None
-        disparity = self.backbone.predict(left_stack, right_stack, hints=backbone_hints)
+        if not getattr(self.backbone, "has_concentration_net", False):
+            left_stack = self.finish_stack(left_stack)
+            right_stack = self.finish_stack(right_stack)
         t4 = time.perf_counter()
-
-        timings.update(bth=(t1 - t0) * 1e3, stack=(t2 - t1) * 1e3, vsh=(t3 - t2) * 1e3, backbone=(t4 - t3) * 1e3,
-                       total=(t4 - t0) * 1e3)
-        result.disparity = np.asarray(disparity, dtype=np.float32)
         result.events_left, result.events_right = n_left, n_right
         result.hallucinated_left, result.hallucinated_right = len(left) - n_left, len(right) - n_right
-        result.timings_ms = timings
+        result.timings_ms.update(bth=(t1 - t0) * 1e3, stack=(t2 - t1) * 1e3, vsh=(t3 - t2) * 1e3,
+                                 concentration=(t4 - t3) * 1e3)
+        backbone_hints = hints.disparity if method in BACKBONE_METHODS else None
+        return PreparedInputs(left_stack, right_stack, backbone_hints, result)
+
+    def run(self, left: Events, right: Events, hints, t_d: int, *, keep_stacks: bool = False) -> FusionResult:
+        """Serve one request from the two event windows (already sliced for t_d) and the latest hint map."""
+        if self.backbone is None:
+            raise RuntimeError("this FusionPipeline has no backbone (built for training); use prepare()")
+        inputs = self.prepare(left, right, hints, t_d)
+        t0 = time.perf_counter()
+        disparity = self.backbone.predict(inputs.left_stack, inputs.right_stack, hints=inputs.hints)
+        result = inputs.result
+        result.timings_ms["backbone"] = (time.perf_counter() - t0) * 1e3
+        result.timings_ms["total"] = sum(result.timings_ms.values())
+        result.disparity = np.asarray(disparity, dtype=np.float32)
         if keep_stacks:
-            result.left_stack, result.right_stack = left_stack, right_stack
+            result.left_stack, result.right_stack = inputs.left_stack, inputs.right_stack
         return result
+
+
+@dataclass
+class PreparedInputs:
+    """The backbone's inputs for one request, and the request's bookkeeping so far."""
+
+    left_stack: np.ndarray
+    right_stack: np.ndarray
+    hints: np.ndarray | None  # hints for guided / concat, None otherwise
+    result: FusionResult
 
 
 class ScanBuffer:
