@@ -143,6 +143,7 @@ class EventRectifier:
         s.dropped_raw_out_of_range += int(raw_bad)
         return Events(x=out[0][:k], y=out[1][:k], t=out[2][:k], p=out[3][:k])
 
+    rectify = apply  # the name the ROS nodes use
     __call__ = apply
 
 

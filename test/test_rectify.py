@@ -27,8 +27,8 @@ def ev(x, y, t=None, p=None):
 def test_identity_keeps_events():
     r = EventRectifier.identity(W, H)
     e = ev([0, 7, 3], [0, 5, 2], p=[0, 1, 0])
-    assert r.apply(e).equals(e)
-    assert r.stats.events_in == 3 and r.stats.events_out == 3
+    assert r.apply(e).equals(e) and r.rectify(e).equals(e) and r(e).equals(e)
+    assert r.stats.events_in == 9 and r.stats.events_out == 9
 
 
 def test_truncation_not_rounding():
