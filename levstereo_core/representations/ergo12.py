@@ -89,150 +89,183 @@ def _normalised_times(t):
 
 
 @kernel
-def _window_stats(x, y, p, ts, start, end, width, slot):
-    """Compact statistics of the pixels hit by events ``[start, end)``.
+def _snapshot(state, rows, into, b):
+    """Copy the first ``rows`` rows of ``state`` (4, size) into ``into[b]`` (``into`` is (B, 4, size))."""
+    for c in range(4):
+        into[b, c, :rows] = state[c, :rows]
 
-    ``slot`` (int32, one per pixel, all 0 on entry and on return) maps a pixel to 1 + its row in the result.
-    Returns ``pixel`` (flat index), ``count`` (2, m) per polarity (row 0 OFF, 1 ON), ``last`` (2, m) index of the
-    last OFF / ON event (−1: none), ``total`` and ``squares`` (2, m) float64 ordered sums of ``t_s`` and ``t_s²``.
-    """
-    size = min(slot.shape[0], end - start)
+
+# state rows: last OFF index, last ON index (−1: none), OFF count, ON count
+_LAST_OFF, _LAST_ON, _N_OFF, _N_ON = 0, 1, 2, 3
+
+
+@kernel
+def _ergo12_kernel(x, y, p, ts, height, width, normalize, out):
+    """All twelve channels into ``out`` (12, H·W) float32, all zeros on entry, from one forward pass."""
+    n = x.shape[0]
+    npix = height * width
+    third = n // 3
+    half = n // 2
+    st4 = half  # suffix windows w4, w5, w6 (halving rule)
+    st5 = st4 + half // 2
+    st6 = st5 + (half // 2) // 2
+    # Pixels get compact rows in first-touch order, so "touched before event b" == "row < rows_at[b]".
+    size = min(npix, n)
+    slot = np.zeros(npix, np.int32)
     pixel = np.empty(size, np.int64)
-    count = np.zeros((2, size), np.int64)
-    last = np.full((2, size), -1, np.int64)
-    total = np.zeros((2, size), np.float64)
-    squares = np.zeros((2, size), np.float64)
-    m = 0
-    for i in range(start, end):
+    state = np.empty((4, size), np.int32)
+    on_sum_w2 = np.zeros(size, np.float64)  # ch6: Σ t_s of ON events in w2, in event order
+    off_sum_w3 = np.zeros(size, np.float64)  # ch1: Σ t_s and Σ t_s² of OFF events in w3
+    off_sq_w3 = np.zeros(size, np.float64)
+    # Snapshots of `state` taken just before events m, 2m, 3m and st6.
+    bounds = np.array([third, 2 * third, 3 * third, st6], np.int64)
+    snap = np.empty((4, 4, size), np.int32)  # only rows < rows_at[b] are ever read
+    rows_at = np.zeros(4, np.int64)
+    taken = np.zeros(4, np.bool_)
+    rows = 0
+    upcoming = bounds.min()
+    for i in range(n):
+        if i == upcoming:  # the boundaries are not sorted (st6 may lie before 3m)
+            for b in range(4):
+                if bounds[b] == i:
+                    _snapshot(state, rows, snap, b)
+                    rows_at[b] = rows
+                    taken[b] = True
+            upcoming = n
+            for b in range(4):
+                if not taken[b]:
+                    upcoming = min(upcoming, bounds[b])
         k = np.int64(y[i]) * width + np.int64(x[i])
         r = slot[k] - 1
         if r < 0:
-            r = m
-            m += 1
-            slot[k] = m
+            r = rows
+            rows += 1
+            slot[k] = rows
             pixel[r] = k
+            state[_LAST_OFF, r] = -1
+            state[_LAST_ON, r] = -1
+            state[_N_OFF, r] = 0
+            state[_N_ON, r] = 0
+        on = p[i] == 1
         q = np.int64(p[i])
-        v = np.float64(ts[i])
-        count[q, r] += 1
-        last[q, r] = i
-        total[q, r] += v
-        squares[q, r] += v * v
-    for r in range(m):
-        slot[pixel[r]] = 0
-    return pixel[:m], count[:, :m], last[:, :m], total[:, :m], squares[:, :m]
+        state[_LAST_OFF + q, r] = i
+        state[_N_OFF + q, r] += 1
+        if third <= i < 2 * third:
+            if on:
+                on_sum_w2[r] += np.float64(ts[i])
+        elif 2 * third <= i < 3 * third:
+            if not on:
+                v = np.float64(ts[i])
+                off_sum_w3[r] += v
+                off_sq_w3[r] += v * v
+    for b in range(4):
+        if not taken[b]:  # boundary at n
+            _snapshot(state, rows, snap, b)
+            rows_at[b] = rows
 
-
-# Function / aggregation codes for the kernel.
-_F = {name: code for code, name in enumerate(FUNCTIONS)}
-_A = {name: code for code, name in enumerate(AGGREGATIONS)}
+    # Per-row channel values (float64, as the official code), then scaling and scattered writes.
+    last_off = state[_LAST_OFF, :rows]
+    last_on = state[_LAST_ON, :rows]
+    n_off = state[_N_OFF, :rows]
+    n_on = state[_N_ON, :rows]
+    v = np.empty(rows, np.float64)
+    full = rows == npix
+    # ch0 (w0, polarity, variance): mean(p²) − mean(p)² with mean(p²) = c / c
+    for r in range(rows):
+        c = np.float64(n_on[r] + n_off[r])
+        mean = np.float64(n_on[r] - n_off[r]) / c
+        v[r] = c / c - mean * mean
+    _scale_and_write(out[0], pixel, v, rows, full, normalize)
+    # ch1 (w3, timestamp_neg, variance)
+    for r in range(rows):
+        c = np.float64(_before(snap, 2, _N_OFF, r, rows_at, 0) - _before(snap, 1, _N_OFF, r, rows_at, 0))
+        mean = off_sum_w3[r] / c if c > 0 else 0.0
+        v[r] = off_sq_w3[r] / c - mean * mean if c > 0 else 0.0
+    _scale_and_write(out[1], pixel, v, rows, full, normalize)
+    # ch2 (w2, count_neg, mean): an OFF event in [m, 2m), i.e. the last OFF before 2m is at m or later
+    for r in range(rows):
+        v[r] = 1.0 if _before(snap, 1, _LAST_OFF, r, rows_at, -1) >= third else 0.0
+    _scale_and_write(out[2], pixel, v, rows, full, normalize)
+    # ch3 (w6, polarity, sum) and ch5 (w6, count, sum): counts since st6
+    for r in range(rows):
+        v[r] = np.float64((n_on[r] - _before(snap, 3, _N_ON, r, rows_at, 0))
+                          - (n_off[r] - _before(snap, 3, _N_OFF, r, rows_at, 0)))
+    _scale_and_write(out[3], pixel, v, rows, full, normalize)
+    for r in range(rows):
+        v[r] = np.float64((n_on[r] - _before(snap, 3, _N_ON, r, rows_at, 0))
+                          + (n_off[r] - _before(snap, 3, _N_OFF, r, rows_at, 0)))
+    _scale_and_write(out[5], pixel, v, rows, full, normalize)
+    # ch4 / ch7 (w5, count_pos / count_neg, mean): the pixel's last ON / OFF event lies in the suffix
+    for r in range(rows):
+        v[r] = 1.0 if last_on[r] >= st5 else 0.0
+    _scale_and_write(out[4], pixel, v, rows, full, normalize)
+    for r in range(rows):
+        v[r] = 1.0 if last_off[r] >= st5 else 0.0
+    _scale_and_write(out[7], pixel, v, rows, full, normalize)
+    # ch6 (w2, timestamp_pos, mean)
+    for r in range(rows):
+        c = np.float64(_before(snap, 1, _N_ON, r, rows_at, 0) - _before(snap, 0, _N_ON, r, rows_at, 0))
+        v[r] = on_sum_w2[r] / c if c > 0 else 0.0
+    _scale_and_write(out[6], pixel, v, rows, full, normalize)
+    # ch8 (w1, timestamp_neg, max): times are non-decreasing, so the max is the last OFF event's time
+    for r in range(rows):
+        i = _before(snap, 0, _LAST_OFF, r, rows_at, -1)
+        v[r] = np.float64(ts[i]) if i >= 0 else 0.0
+    _scale_and_write(out[8], pixel, v, rows, full, normalize)
+    # ch9 (w0, timestamp_pos, max)
+    for r in range(rows):
+        v[r] = np.float64(ts[last_on[r]]) if last_on[r] >= 0 else 0.0
+    _scale_and_write(out[9], pixel, v, rows, full, normalize)
+    # ch10 (w4, timestamp, max)
+    for r in range(rows):
+        i = max(last_on[r], last_off[r])
+        v[r] = np.float64(ts[i]) if i >= st4 else 0.0
+    _scale_and_write(out[10], pixel, v, rows, full, normalize)
+    # ch11 (w1, count, mean): touched before event m
+    for r in range(rows):
+        v[r] = 1.0 if r < rows_at[0] else 0.0
+    _scale_and_write(out[11], pixel, v, rows, full, normalize)
 
 
 @kernel
-def _channel_values(function, aggregation, count, last, total, squares, ts, min_index):
-    """float64 value per compact pixel of one triplet (``min_index``: events before it are outside a suffix
-    window, used only for triplets decided by the last event)."""
-    m = count.shape[1]
-    out = np.zeros(m, np.float64)
-    for r in range(m):
-        last_off = last[0, r] if last[0, r] >= min_index else -1
-        last_on = last[1, r] if last[1, r] >= min_index else -1
-        n_off = np.float64(count[0, r])
-        n_on = np.float64(count[1, r])
-        v = 0.0
-        if function == 0:  # timestamp (only max is used: the last event's time; times are non-decreasing)
-            i = max(last_off, last_on)
-            v = np.float64(ts[i]) if i >= 0 else 0.0
-        elif function == 1 or function == 2:  # timestamp_pos / timestamp_neg
-            q = 1 if function == 1 else 0
-            c = n_on if q == 1 else n_off
-            i = last_on if q == 1 else last_off
-            if aggregation == 2:  # max
-                v = np.float64(ts[i]) if i >= 0 else 0.0
-            elif c > 0:
-                mean = total[q, r] / c
-                if aggregation == 0:
-                    v = total[q, r]
-                elif aggregation == 1:
-                    v = mean
-                else:  # variance: mean(t²) − mean(t)²
-                    v = squares[q, r] / c - mean * mean
-        elif function == 3:  # polarity ±1: sums of ±1 are exact integers
-            c = n_on + n_off
-            s = n_on - n_off
-            if aggregation == 0:
-                v = s
-            elif c > 0:
-                if aggregation == 1:
-                    v = s / c
-                elif aggregation == 2:
-                    v = 1.0 if n_on > 0 else -1.0
-                else:  # mean(p²) = c / c = 1
-                    mean = s / c
-                    v = c / c - mean * mean
-        else:  # count, count_pos, count_neg
-            if function == 4:
-                c = n_on + n_off
-                present = last_on >= 0 or last_off >= 0
-            elif function == 5:
-                c = n_on
-                present = last_on >= 0
-            else:
-                c = n_off
-                present = last_off >= 0
-            if aggregation == 0:
-                v = c
-            elif present:  # mean and max of ones
-                v = 1.0 if aggregation != 3 else 0.0
-        out[r] = v
-    return out
-
-
-@kernel
-def _write_channel(channel, pixel, values, normalize):
-    """Write one channel (all zeros on entry) from compact values; min–max over the whole image if asked."""
-    npix = channel.shape[0]
+def _scale_and_write(plane, pixel, v, rows, full, normalize):
+    """Write compact values into a channel that is all zeros on entry; min–max over the whole image (pixels
+    without events hold 0) when ``normalize``, ``v − min`` for a zero range (the guarded official rule)."""
     if not normalize:
-        for r in range(pixel.shape[0]):
-            channel[pixel[r]] = np.float32(values[r])
+        for r in range(rows):
+            plane[pixel[r]] = np.float32(v[r])
         return
-    low = 0.0 if pixel.shape[0] < npix else np.inf  # pixels without events hold 0
-    top = 0.0 if pixel.shape[0] < npix else -np.inf
-    for r in range(values.shape[0]):
-        low = min(low, values[r])
-        top = max(top, values[r])
+    low = 0.0 if not full else np.inf
+    top = 0.0 if not full else -np.inf
+    for r in range(rows):
+        low = min(low, v[r])
+        top = max(top, v[r])
     span = top - low
-    zero = (0.0 - low) / span if span > 0 else 0.0 - low
-    if zero != 0.0:
-        channel[:] = np.float32(zero)
-    for r in range(pixel.shape[0]):
-        v = values[r] - low
-        channel[pixel[r]] = np.float32(v / span if span > 0 else v)
+    if span > 0:
+        zero = (0.0 - low) / span
+        if zero != 0.0:
+            plane[:] = np.float32(zero)
+        for r in range(rows):
+            plane[pixel[r]] = np.float32((v[r] - low) / span)
+    else:
+        if low != 0.0:
+            plane[:] = np.float32(0.0 - low)
+        for r in range(rows):
+            plane[pixel[r]] = np.float32(v[r] - low)
+
+
+@kernel
+def _before(snap, b, column, r, rows_at, missing):
+    """``state[column, r]`` as it was just before boundary ``b`` (``missing`` if the row did not exist yet)."""
+    return np.int64(snap[b, column, r]) if r < rows_at[b] else np.int64(missing)
 
 
 def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ERGO12Config()) -> np.ndarray:
     """(12, height, width) float32: the ERGO-12 channels of :data:`CHANNEL_TRIPLETS`."""
     window = check_window(events, height, width)
-    out = np.zeros((CHANNELS, int(height) * int(width)), np.float32)
     if window.n == 0:
-        return out.reshape(CHANNELS, height, width)
-    x, y, p = events.x, events.y, events.p
+        return np.zeros((CHANNELS, height, width), np.float32)
+    out = np.zeros((CHANNELS, int(height) * int(width)), np.float32)
     ts = _normalised_times(events.t)
-    bounds = window_bounds(window.n)
-    slot = np.zeros(int(height) * int(width), np.int32)
-    stats: dict[int, tuple] = {}
-
-    def window_stats(w: int) -> tuple:
-        if w not in stats:
-            start, end = bounds[w]
-            stats[w] = _window_stats(x, y, p, ts, start, end, int(width), slot)
-        return stats[w]
-
-    for channel, (w, function, aggregation) in enumerate(CHANNEL_TRIPLETS):
-        min_index = 0
-        source = w
-        if w >= 4 and (function, aggregation) in _LAST_EVENT_ONLY:
-            source, min_index = 0, bounds[w][0]  # the last event of a suffix window is the pixel's last event
-        pixel, count, last, total, squares = window_stats(source)
-        values = _channel_values(_F[function], _A[aggregation], count, last, total, squares, ts, min_index)
-        _write_channel(out[channel], pixel, values, bool(config.normalize))
+    _ergo12_kernel(events.x, events.y, events.p, ts, int(height), int(width), bool(config.normalize), out)
     return out.reshape(CHANNELS, height, width)
