@@ -128,8 +128,11 @@ def _update_high(h, time_high, counters):
 
 @kernel
 def _decode(words, state, width, height, use_limit, limit, strict,
-            out_x, out_y, out_t, out_p, n0, trig_t, trig_edge, trig_id, nt0, counters):
+            out_x, out_y, out_t, out_p, n0, trig_t, trig_edge, trig_id, nt0, counters, trailing_zeros):
     """Decode one packet's ``words`` carrying ``state``; CD events go to ``out[n0:]``, triggers to ``trig[nt0:]``.
+
+    ``trailing_zeros``: the 4096-entry table of the lowest set bit of a 12-bit mask (passed in: numba's disk
+    cache handles global arrays poorly).
 
     Returns ``(n_cd_end, n_trig_end, status, word_index)``: status 0 = all decoded; 1 = stopped at the
     TIME_LOW at ``word_index`` whose time reached ``limit``; 2 = unsupported word at ``word_index`` (strict).
@@ -149,92 +152,92 @@ def _decode(words, state, width, height, use_limit, limit, strict,
     stop = -1
     i = 0
     end = words.shape[0]
-    if True:  # one packet (kept as a block so the start-up scan reads as a phase)
-        if not valid:
-            seen_high = False
-            while i < end:
-                w = np.int64(words[i])
-                code = w >> 12
-                i += 1
-                if code == TIME_LOW:
-                    low = w & 0xFFF
-                    if seen_high:
-                        valid = True
-                        break
-                elif code == TIME_HIGH:
-                    high = _update_high(w & 0xFFF, high, counters)
-                    seen_high = True
-                else:
-                    counters[C_STARTUP] += 1
-            t_now = (high | low) * mult
+    # start-up: only time words count until a TIME_LOW follows a TIME_HIGH of this payload
+    if not valid:
+        seen_high = False
         while i < end:
             w = np.int64(words[i])
             code = w >> 12
-            if code == ADDR_X:
-                x = w & 0x7FF
-                if x < width and y_ok:
-                    out_x[n] = x
-                    out_y[n] = ey
-                    out_t[n] = t_now
-                    out_p[n] = (w >> 11) & 1
-                    n += 1
-                else:
-                    counters[C_OUT_OF_RANGE] += 1
-            elif code == VECT_12 or code == VECT_8:
-                n_bits = 12 if code == VECT_12 else 8
-                mask = w & ((1 << n_bits) - 1)
-                if y_ok and bx + n_bits <= width:
-                    # whole vector inside the sensor: visit only the set bits, in ascending order
-                    while mask:
-                        out_x[n] = bx + _CTZ_12[mask]
-                        out_y[n] = ey
-                        out_t[n] = t_now
-                        out_p[n] = pol
-                        n += 1
-                        mask &= mask - 1
-                else:
-                    for b in range(n_bits):
-                        if (mask >> b) & 1:
-                            ex = (bx + b) & 0xFFFF
-                            if ex < width and y_ok:
-                                out_x[n] = ex
-                                out_y[n] = ey
-                                out_t[n] = t_now
-                                out_p[n] = pol
-                                n += 1
-                            else:
-                                counters[C_OUT_OF_RANGE] += 1
-                bx = (bx + n_bits) & 0xFFFF
-            elif code == ADDR_Y:
-                ey = w & 0x7FF
-                y_ok = ey < height
-            elif code == TIME_LOW:
+            i += 1
+            if code == TIME_LOW:
                 low = w & 0xFFF
-                t_now = (high | low) * mult
-                if use_limit and t_now >= limit:
-                    status = _STOPPED_AT_LIMIT
-                    stop = i
+                if seen_high:
+                    valid = True
                     break
             elif code == TIME_HIGH:
                 high = _update_high(w & 0xFFF, high, counters)
-                t_now = (high | low) * mult
-            elif code == VECT_BASE_X:
-                bx = w & 0x7FF
-                pol = (w >> 11) & 1
-            elif code == EXT_TRIGGER:
-                trig_t[nt] = t_now
-                trig_edge[nt] = w & 1
-                trig_id[nt] = (w >> 8) & 0xF
-                nt += 1
-            elif code == OTHERS or code == CONTINUED_4 or code == CONTINUED_12:
-                pass
+                seen_high = True
             else:
-                if strict:
-                    status = _UNSUPPORTED
-                    stop = i
-                    break
-                counters[C_UNSUPPORTED] += 1
-            i += 1
+                counters[C_STARTUP] += 1
+        t_now = (high | low) * mult
+    while i < end:
+        w = np.int64(words[i])
+        code = w >> 12
+        if code == ADDR_X:
+            x = w & 0x7FF
+            if x < width and y_ok:
+                out_x[n] = x
+                out_y[n] = ey
+                out_t[n] = t_now
+                out_p[n] = (w >> 11) & 1
+                n += 1
+            else:
+                counters[C_OUT_OF_RANGE] += 1
+        elif code == VECT_12 or code == VECT_8:
+            n_bits = 12 if code == VECT_12 else 8
+            mask = w & ((1 << n_bits) - 1)
+            if y_ok and bx + n_bits <= width:
+                # whole vector inside the sensor: visit only the set bits, in ascending order
+                while mask:
+                    out_x[n] = bx + _CTZ_12[mask]
+                    out_y[n] = ey
+                    out_t[n] = t_now
+                    out_p[n] = pol
+                    n += 1
+                    mask &= mask - 1
+            else:
+                for b in range(n_bits):
+                    if (mask >> b) & 1:
+                        ex = (bx + b) & 0xFFFF
+                        if ex < width and y_ok:
+                            out_x[n] = ex
+                            out_y[n] = ey
+                            out_t[n] = t_now
+                            out_p[n] = pol
+                            n += 1
+                        else:
+                            counters[C_OUT_OF_RANGE] += 1
+            bx = (bx + n_bits) & 0xFFFF
+        elif code == ADDR_Y:
+            ey = w & 0x7FF
+            y_ok = ey < height
+        elif code == TIME_LOW:
+            low = w & 0xFFF
+            t_now = (high | low) * mult
+            if use_limit and t_now >= limit:
+                status = _STOPPED_AT_LIMIT
+                stop = i
+                break
+        elif code == TIME_HIGH:
+            high = _update_high(w & 0xFFF, high, counters)
+            t_now = (high | low) * mult
+        elif code == VECT_BASE_X:
+            bx = w & 0x7FF
+            pol = (w >> 11) & 1
+        elif code == EXT_TRIGGER:
+            trig_t[nt] = t_now
+            trig_edge[nt] = w & 1
+            trig_id[nt] = (w >> 8) & 0xF
+            nt += 1
+        elif code == OTHERS or code == CONTINUED_4 or code == CONTINUED_12:
+            pass
+        else:
+            if strict:
+                status = _UNSUPPORTED
+                stop = i
+                break
+            counters[C_UNSUPPORTED] += 1
+        i += 1
     state[S_Y] = ey
     state[S_LOW] = low
     state[S_HIGH] = high
@@ -379,7 +382,7 @@ class Evt3Decoder:
             if w.shape[0] == 0:
                 continue
             n, nt, status, stop = _decode(w, self._state, self.width, self.height, use_limit, lim, strict,
-                                          *out, n, *trig, nt, counters)
+                                          *out, n, *trig, nt, counters, _CTZ_12)
             if status == _UNSUPPORTED:
                 break
         counters[C_TRAILING] = trailing
