@@ -1,14 +1,16 @@
 """The ``mono`` encoding (deprecated upstream, still decoded): one CD event per little-endian uint64 word.
 
 Word layout (``event_encodings_spec.md`` §2): bits 0–31 ``dt`` (ns, unsigned), 32–47 ``x``, 48–62 ``y``,
-63 polarity. Event time ``t = time_base + dt`` (uint64 arithmetic, stored as int64 ns).
+63 polarity. Event time ``t = time_base + dt`` (uint64 arithmetic, stored as int64 ns — exact below 2**63 ns,
+i.e. for any real clock).
 
 Decoder (:class:`MonoDecoder`, made by ``make_decoder("mono", width, height)``):
 
 * stateless per word: per packet a vectorisable check that every event is inside the sensor, then a
-  straight copy loop (or, when some are outside, a branch-free compacting loop); single-threaded. A ``prange`` version over chunks was measured slower on the 2-core target
-  machine — the pass is memory-bound and the worker threads wait for the scheduler when other processes load
-  the cores — so the kernel is serial. ``decode_packets`` decodes many packets into one preallocated output;
+  straight copy loop (or, when some are outside, a branch-free compacting loop). Single-threaded: a
+  ``prange`` version over chunks was measured slower on the 2-core target machine (the pass is memory-bound,
+  and the worker threads wait for the scheduler whenever other processes load the cores). ``decode_packets``
+  decodes many packets into one preallocated output;
 * **out-of-range events are dropped and counted** (``stats.out_of_range``). Upstream emits every word
   without a geometry check; this core's ``Events`` contract requires coordinates inside the sensor;
 * a trailing partial word (payload length not a multiple of 8, which upstream reads past) is ignored and
@@ -45,8 +47,6 @@ _U15_MASK = np.uint64(0x7FFF)
 _SHIFT_X = np.uint64(32)
 _SHIFT_Y = np.uint64(48)
 _SHIFT_P = np.uint64(63)
-_ONE = np.uint64(1)
-
 
 
 # ---------------------------------------------------------------------------------------------- kernels
