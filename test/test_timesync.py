@@ -159,3 +159,28 @@ def test_config_validation():
         TimeSyncConfig(buckets=0)
     with pytest.raises(ValueError):
         TimeSyncConfig(reset_threshold_ns=0)
+
+
+def test_real_evt3_bag_stamps(testbags_dir):
+    """On the upstream evt3 recording every packet's stamp lies at or after the mapped time of its first event
+    (delays are positive), and within a few ms of it."""
+    from rosbags.highlevel import AnyReader
+
+    from levstereo_core.codecs import make_decoder
+    from levstereo_core.msgdefs import typestore
+
+    with AnyReader([testbags_dir / "test_data_evt3_trigger"], default_typestore=typestore()) as reader:
+        msgs = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()]
+    dec = make_decoder("evt3", 1280, 720)
+    sync = ClockSync()
+    pairs = []
+    for m in msgs:
+        events = dec.decode(m.events, m.time_base)
+        stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+        if len(events):
+            u = sync.observe_packet(stamp, events, "left")
+            assert u.accepted and not u.reset
+            assert stamp - sync.to_ros(int(events.t[0])) >= 0  # causal: never ahead of the stamp
+            pairs.append((stamp, int(events.t[0])))
+    residual = np.array([s - sync.to_ros(t) for s, t in pairs])
+    assert residual.min() >= 0 and residual.max() < 5 * MS and np.median(residual) < 1 * MS
