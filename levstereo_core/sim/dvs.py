@@ -12,8 +12,8 @@ Background-activity noise (the leak/shot-noise events of real sensors) is a Pois
 random polarity, independent of the signal; it is what remains when the camera and the scene are still.
 
 All randomness comes from the ``numpy.random.Generator`` passed in. The crossing kernels are serial (the
-simulator runs one thread per camera) and deterministic: a first pass counts events per row, a second writes them
-at fixed offsets.
+simulator runs one thread per camera) and deterministic: one pass over the frame lists the pixels that cross a
+threshold (in row-major order), a second counts their events and a third writes them.
 """
 from __future__ import annotations
 
@@ -85,32 +85,46 @@ def _pixel_crossings(l0, l1, ref, c_on, c_off, last, t0, dt, refractory, emit, x
 
 
 @kernel
-def _count_rows(l0, l1, ref, c_on, c_off, last, t0, dt, refractory, counts):
-    height, width = l0.shape
-    dummy16 = np.empty(0, np.uint16)
-    dummy64 = np.empty(0, np.int64)
-    dummy8 = np.empty(0, np.int8)
-    for y in range(height):
-        total = 0
-        for x in range(width):
-            n, _r, _l = _pixel_crossings(np.float64(l0[y, x]), np.float64(l1[y, x]), ref[y, x], c_on[y, x],
-                                         c_off[y, x], last[y, x], t0, dt, refractory, False, dummy16, dummy16,
-                                         dummy64, dummy8, 0, x, y)
-            total += n
-        counts[y] = total
+def _find_active(l1, ref, c_on, c_off, active):
+    """Flat indices (row-major) of the pixels whose new level crosses a threshold; returns how many.
+
+    Only this pass touches every pixel, and it reads just the new frame and the thresholds: pixels stay
+    within one threshold of the previous frame's level, so one that does not cross now never changed enough.
+    """
+    n = 0
+    for i in range(l1.shape[0]):
+        v = np.float64(l1[i])
+        r = ref[i]
+        if v >= r + c_on[i] or v <= r - c_off[i]:
+            active[n] = i
+            n += 1
+    return n
 
 
 @kernel
-def _emit_rows(l0, l1, ref, c_on, c_off, last, t0, dt, refractory, offsets, xs, ys, ts, ps):
-    height, width = l0.shape
-    for y in range(height):
-        pos = offsets[y]
-        for x in range(width):
-            n, r, lt = _pixel_crossings(np.float64(l0[y, x]), np.float64(l1[y, x]), ref[y, x], c_on[y, x],
-                                        c_off[y, x], last[y, x], t0, dt, refractory, True, xs, ys, ts, ps, pos, x, y)
-            ref[y, x] = r
-            last[y, x] = lt
-            pos += n
+def _count_active(active, n_active, l0, l1, ref, c_on, c_off, last, t0, dt, refractory):
+    dummy16 = np.empty(0, np.uint16)
+    dummy64 = np.empty(0, np.int64)
+    dummy8 = np.empty(0, np.int8)
+    total = 0
+    for k in range(n_active):
+        i = active[k]
+        n, _r, _l = _pixel_crossings(np.float64(l0[i]), np.float64(l1[i]), ref[i], c_on[i], c_off[i], last[i], t0,
+                                     dt, refractory, False, dummy16, dummy16, dummy64, dummy8, 0, 0, 0)
+        total += n
+    return total
+
+
+@kernel
+def _emit_active(active, n_active, width, l0, l1, ref, c_on, c_off, last, t0, dt, refractory, xs, ys, ts, ps):
+    pos = 0
+    for k in range(n_active):
+        i = active[k]
+        n, r, lt = _pixel_crossings(np.float64(l0[i]), np.float64(l1[i]), ref[i], c_on[i], c_off[i], last[i], t0,
+                                    dt, refractory, True, xs, ys, ts, ps, pos, i % width, i // width)
+        ref[i] = r
+        last[i] = lt
+        pos += n
 
 
 class DvsPixelArray:
@@ -134,7 +148,7 @@ class DvsPixelArray:
         self.ref = np.asarray(initial_log, dtype=np.float64).copy()
         # "never fired": far enough in the past that the first crossing is never refractory
         self.last = np.full(shape, np.int64(t_start_ns) - np.int64(params.refractory_ns) - SENSOR_TICK_NS, np.int64)
-        self._counts = np.empty(self.height, np.int64)
+        self._active = np.empty(self.height * self.width, np.int64)
 
     def step(self, log_prev: np.ndarray, log_next: np.ndarray, t0_ns: int, t1_ns: int) -> Events:
         """Events of the interval [t0, t1) between two frames, ordered by pixel row then column (not by time)."""
@@ -142,17 +156,18 @@ class DvsPixelArray:
         if dt < SENSOR_TICK_NS or dt % SENSOR_TICK_NS or int(t0_ns) % SENSOR_TICK_NS:
             raise ValueError(f"frame times must be whole microseconds at least 1 µs apart, got {t0_ns} .. {t1_ns}")
         p = self.params
-        _count_rows(log_prev, log_next, self.ref, self.c_on, self.c_off, self.last, int(t0_ns), dt,
-                    int(p.refractory_ns), self._counts)
-        offsets = np.zeros(self.height, np.int64)
-        np.cumsum(self._counts[:-1], out=offsets[1:])
-        total = int(self._counts.sum())
+        l0 = np.ascontiguousarray(log_prev).reshape(-1)
+        l1 = np.ascontiguousarray(log_next).reshape(-1)
+        ref, c_on, c_off, last = (a.reshape(-1) for a in (self.ref, self.c_on, self.c_off, self.last))
+        n_active = _find_active(l1, ref, c_on, c_off, self._active)
+        total = _count_active(self._active, n_active, l0, l1, ref, c_on, c_off, last, int(t0_ns), dt,
+                              int(p.refractory_ns))
         xs = np.empty(total, np.uint16)
         ys = np.empty(total, np.uint16)
         ts = np.empty(total, np.int64)
         ps = np.empty(total, np.int8)
-        _emit_rows(log_prev, log_next, self.ref, self.c_on, self.c_off, self.last, int(t0_ns), dt,
-                   int(p.refractory_ns), offsets, xs, ys, ts, ps)
+        _emit_active(self._active, n_active, self.width, l0, l1, ref, c_on, c_off, last, int(t0_ns), dt,
+                     int(p.refractory_ns), xs, ys, ts, ps)
         return Events(x=xs, y=ys, t=ts, p=ps)
 
 
