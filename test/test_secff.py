@@ -262,8 +262,9 @@ def test_predict_for_every_representation(representation, rng):
     # deterministic: same seed → same weights → same output
     again = make_backbone("secff", representation=representation, device="cpu").predict(left, right)
     np.testing.assert_array_equal(disp, again)
+    wrong = np.zeros((c + 1, H, W), np.float32)
     with pytest.raises(ValueError, match="channels"):
-        backbone.predict(left[:1], right[:1])
+        backbone.predict(wrong, wrong)
 
 
 def test_padding_is_top_and_right_and_output_is_cropped(rng):
@@ -420,3 +421,20 @@ def test_cuda_matches_cpu(rng):
     auto = create(representation="concentration", device="auto")
     assert auto.device.type == "cuda"
     np.testing.assert_allclose(auto.predict(left, right), cpu, rtol=1e-3, atol=1e-2)
+
+
+def test_concentration_accepts_mdes_or_already_concentrated_stacks(rng):
+    backbone = create(representation="concentration", device="cpu")
+    mdes = rng.integers(-1, 2, (12, 24, 48)).astype(np.float32)
+    right = np.roll(mdes, -2, axis=2)
+    with torch.no_grad():
+        net = backbone.network.concentration_net
+        conc_l = net(torch.from_numpy(mdes)[None])[0].numpy()
+        conc_r = net(torch.from_numpy(right)[None])[0].numpy()
+    assert conc_l.shape == (1, 24, 48)
+    np.testing.assert_allclose(backbone.predict(conc_l, conc_r), backbone.predict(mdes, right), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="expects 12 or 1"):
+        backbone.predict(mdes[:3], right[:3])
+    with pytest.raises(ValueError, match="concentrated=True"):
+        create(representation="mdes", device="cpu").network(torch.zeros(1, 1, 24, 24), torch.zeros(1, 1, 24, 24),
+                                                            concentrated=True)

@@ -188,10 +188,12 @@ class SECFFBackbone:
     def forward(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None = None) -> list[torch.Tensor]:
         """Batched forward: ``B×C×H×W`` stacks (H, W multiples of the network's need), optional ``B×1×H×W`` hints
         → pyramid ``[d12, d6, d3, r_half, r_full]``. Runs in whatever mode ``network`` is in (``train()`` for
-        training); tensors are moved to :attr:`device`."""
+        training); tensors are moved to :attr:`device`. For ``concentration`` the stacks may be the 12-channel
+        MDES (the network's own ConcentrationNet runs, as in training) or already concentrated (1 channel)."""
         left, right = left.to(self.device), right.to(self.device)
         hints = None if hints is None else hints.to(self.device)
-        return self.network(left, right, hints)
+        concentrated = self.network.uses_concentration and left.dim() == 4 and left.shape[1] == 1 != self.in_channels
+        return self.network(left, right, hints, concentrated=concentrated)
 
     def train(self, mode: bool = True) -> "SECFFBackbone":
         self.network.train(mode)
@@ -213,10 +215,11 @@ class SECFFBackbone:
         array = np.asarray(stack)
         if array.ndim != 3:
             raise ValueError(f"{name} must be a (C, H, W) stack, got shape {array.shape}")
-        if array.shape[0] != self.in_channels:
+        accepted = (self.in_channels, 1) if self.network.uses_concentration else (self.in_channels,)
+        if array.shape[0] not in accepted:
             raise ValueError(
                 f"{name} has {array.shape[0]} channels but the {self.representation!r} SE-CFF network expects "
-                f"{self.in_channels}"
+                f"{' or '.join(map(str, accepted))}"
             )
         if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
             raise ValueError(f"{name} must be a real numeric array, got dtype {array.dtype}")
@@ -229,7 +232,9 @@ class SECFFBackbone:
         """Disparity of one stereo pair.
 
         Args:
-            left_stack, right_stack: ``(C, H, W)`` float32 stacks of the configured representation.
+            left_stack, right_stack: ``(C, H, W)`` float32 stacks of the configured representation. For
+                ``concentration`` either the 12-channel MDES stack — preferred: the network's own (checkpoint)
+                ConcentrationNet reduces it — or an already concentrated ``(1, H, W)`` stack, which skips it.
             hints: optional ``(H, W)`` float32 LiDAR disparities (0, negative or non-finite = none); used by the
                 Guided / Concat fusions, ignored with fusion ``"none"``.
         Returns:

@@ -135,16 +135,22 @@ class EventStereoMatchingNetwork(nn.Module):
         """H and W must be multiples of this (12 for the FPN; 24 with the concentration U-Net's 3 poolings)."""
         return 24 if self.uses_concentration else 12
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None = None) -> list[torch.Tensor]:
+    def forward(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None = None, *,
+                concentrated: bool = False) -> list[torch.Tensor]:
         """Args:
             left, right: ``B×C×H×W`` float stacks (H, W multiples of :attr:`size_multiple`).
             hints: optional ``B×1×H×W`` (or ``B×H×W``) sparse disparity, 0 = no LiDAR point; used by the fusion.
+            concentrated: the stacks are already the 1-channel output of a ConcentrationNet (only for networks
+                built with ``concentration=True``): skip ``concentration_net``.
         Returns:
             The disparity pyramid ``[d12, d6, d3, r_half, r_full]``; ``r_full`` (``B×H×W``) is the prediction.
         """
+        if concentrated and not self.uses_concentration:
+            raise ValueError("concentrated=True needs a network built with concentration=True")
+        channels = 1 if concentrated else self.in_channels
         for name, x in (("left", left), ("right", right)):
-            if x.dim() != 4 or x.shape[1] != self.in_channels:
-                raise ValueError(f"{name} must be B×{self.in_channels}×H×W, got {tuple(x.shape)}")
+            if x.dim() != 4 or x.shape[1] != channels:
+                raise ValueError(f"{name} must be B×{channels}×H×W, got {tuple(x.shape)}")
         if left.shape != right.shape:
             raise ValueError(f"left and right shapes differ: {tuple(left.shape)} vs {tuple(right.shape)}")
         h, w = left.shape[-2:]
@@ -158,7 +164,7 @@ class EventStereoMatchingNetwork(nn.Module):
                 raise ValueError(f"hints must be B×1×H×W = {(left.shape[0], 1, h, w)}, got {tuple(hints.shape)}")
             hints = torch.where(torch.isfinite(hints) & (hints > 0), hints, torch.zeros_like(hints)).to(left.dtype)
 
-        if self.uses_concentration:
+        if self.uses_concentration and not concentrated:
             left, right = self.concentration_net(left), self.concentration_net(right)
         lidar_left = None
         if self.fusion in ("concat", "guided_concat"):
