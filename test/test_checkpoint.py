@@ -102,13 +102,18 @@ def _small_inputs(rng, c, h=24, w=48):
 # ----------------------------------------------------------------------------------------------------------------
 def test_round_trip_preserves_weights_metadata_and_outputs(tmp_path, rng):
     src = create(representation="tencode", device="cpu", seed=1)
+    optimizer = torch.optim.Adam(src.network.parameter_groups(5e-4), weight_decay=1e-4)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=10)
     with torch.no_grad():  # make the running statistics non-trivial too
         for m in src.network.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
                 m.running_mean.uniform_(-0.1, 0.1)
                 m.running_var.uniform_(0.5, 1.5)
-    path = src.save(tmp_path / "ckpt" / "tencode.pth", epoch=7)
+    path = src.save(tmp_path / "ckpt" / "tencode.pth", epoch=7, optimizer=optimizer, scheduler=scheduler)
     ckpt = load_checkpoint(path)
+    resumed = torch.optim.Adam(src.network.parameter_groups(5e-4), weight_decay=1e-4)
+    resumed.load_state_dict(ckpt.optimizer)  # training can resume from the file
+    assert [g["lr"] for g in resumed.param_groups] == [5e-4, 5e-5] and ckpt.scheduler["step_size"] == 10
     assert ckpt.epoch == 7 and ckpt.representation == "tencode" and ckpt.in_channels == 3
     assert ckpt.levstereo["fusion"] == "none" and ckpt.max_disparity == 192
     assert ckpt.config["MODEL"]["PARAMS"]["skip_concentration_net"] is True

@@ -128,6 +128,7 @@ class Checkpoint:
         config: the stored ``cfg`` as plain nested dicts (``None`` if absent).
         args: the stored command-line ``args`` as a plain dict (``None`` if absent).
         levstereo: our own metadata (fusion, max disparity …) when the file was written by :func:`save_checkpoint`.
+        optimizer, scheduler: their stored ``state_dict()`` (for resuming training), or ``None``.
         extras: names of the other top-level entries (optimizer, scheduler …), not loaded into the model.
     """
 
@@ -138,6 +139,8 @@ class Checkpoint:
     config: dict | None = None
     args: dict | None = None
     levstereo: dict | None = None
+    optimizer: dict | None = None
+    scheduler: dict | None = None
     extras: tuple[str, ...] = field(default_factory=tuple)
 
     @property
@@ -260,8 +263,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         args = {"value": args}
     epoch = top.get("epoch")
     epoch = int(epoch) if isinstance(epoch, (int, np.integer)) and not isinstance(epoch, bool) else None
+    optimizer = top.get("optimizer") if isinstance(top.get("optimizer"), Mapping) else None
+    scheduler = top.get("scheduler") if isinstance(top.get("scheduler"), Mapping) else None
     ckpt = Checkpoint(path=str(path), state_dict=state, epoch=epoch, config=config, args=args, levstereo=levstereo,
-                      extras=tuple(k for k in top if k not in ("model", "cfg", "args", "epoch", "levstereo")))
+                      optimizer=optimizer, scheduler=scheduler, extras=tuple(k for k in top if k not in ("model", "cfg", "args", "epoch", "levstereo")))
     return dataclasses.replace(ckpt, representation=_representation(
         config, levstereo, ckpt.in_channels, ckpt.uses_concentration))
 
