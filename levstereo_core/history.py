@@ -208,7 +208,8 @@ class EventHistory:
 
     # ------------------------------------------------------------------------------------------ queries
     def __len__(self) -> int:
-        return self._hi - self._lo
+        with self._lock:
+            return self._hi - self._lo
 
     @property
     def latest_time(self) -> int | None:
