@@ -15,11 +15,14 @@ project typestore (``EventPacket`` and the legacy ``EventArray``) for bags that 
 
 Cameras are named ``"left"``/``"right"`` when the topic says so, otherwise by the topic name.
 
-Sensor time → ROS time. Decoders give sensor time. Each event topic gets one offset, estimated before reading:
-the smallest ``header.stamp − first event time`` over the first :data:`OFFSET_PACKETS` non-empty packets
-(a driver stamps a packet no earlier than its first event, so the least-delayed packet is the best pairing).
-For bags written by :class:`~levstereo_core.bagio.writer.RecordingWriter` every packet is stamped with the
-ROS time of its first event, so the offset — and every event time read back — is exact.
+Sensor time → ROS time follows the project's policy, :class:`levstereo_core.timesync.ClockSync`: each packet's
+``header.stamp`` is paired with the sensor time of its first event and the offset is the lower envelope of
+those samples (drivers stamp a packet no earlier than its first event). ``left`` and ``right`` event topics form
+one hardware-synchronised pair and share one estimator; any other event topic gets its own. Before the first
+item the estimator is primed with the first :data:`OFFSET_PACKETS` non-empty packets of every event topic, so
+early events are not mapped with a single packet's delay; later packets keep feeding it (drift). For bags
+written by :class:`~levstereo_core.bagio.writer.RecordingWriter` every packet is stamped with the ROS time of
+its first event, so the offset — and every event time read back — is exact.
 """
 from __future__ import annotations
 
@@ -140,7 +143,8 @@ class Recording:
         self.topics = {c.topic: c.msgtype for c in self._reader.connections}
         self.event_topics = sorted(t for t, ty in self.topics.items() if ty in EVENT_TYPES)
         self.cameras = {topic: _camera_name(topic) for topic in self.event_topics}
-        self._offsets: dict[str, int] | None = None
+        self._syncs = None
+        self._primed: dict[str, int] = {}
         self._calibration: StereoCalibration | None = None
         self._calibration_read = False
 
@@ -173,29 +177,39 @@ class Recording:
             raise BagReadError(f"{self.path}: {topic}: {exc}") from exc
 
     # ------------------------------------------------------------------------------------------ clocks
-    def time_offsets(self) -> dict[str, int]:
-        """ROS − sensor time offset of every event topic (ns), see the module docstring."""
-        if self._offsets is None:
-            offsets = {}
-            for topic in self.event_topics:
-                decoder = None
-                best = None
-                used = 0
-                for conn, _t, raw in self._reader.messages(connections=self._connections({topic})):
-                    msg = self._decode(conn, raw)
-                    if decoder is None:
-                        decoder = self._make_decoder(topic, msg)
-                    events = decoder.decode(msg.events, msg.time_base)
-                    if len(events) == 0:
-                        continue
-                    delta = m.stamp_ns(msg.header) - int(events.t[0])
-                    best = delta if best is None else min(best, delta)
-                    used += 1
-                    if used >= OFFSET_PACKETS:
-                        break
-                offsets[topic] = 0 if best is None else int(best)
-            self._offsets = offsets
-        return self._offsets
+    def _sync_group(self, topic: str) -> str:
+        return "stereo" if self.cameras[topic] in ("left", "right") else topic
+
+    def _prime_clocks(self) -> None:
+        """Feed the first non-empty packets of every event topic (in log order) to the clock estimators."""
+        from levstereo_core.timesync import ClockSync
+
+        if self._syncs is not None:
+            return
+        self._syncs = {self._sync_group(t): ClockSync() for t in self.event_topics}
+        self._primed = {t: 0 for t in self.event_topics}
+        used = {t: 0 for t in self.event_topics}
+        decoders = {}
+        for conn, _t, raw in self._reader.messages(connections=self._connections(set(self.event_topics))):
+            topic = conn.topic
+            if used[topic] >= OFFSET_PACKETS:
+                if all(n >= OFFSET_PACKETS for n in used.values()):
+                    break
+                continue
+            msg = self._decode(conn, raw)
+            decoder = decoders.get(topic)
+            if decoder is None:
+                decoder = decoders[topic] = self._make_decoder(topic, msg)
+            events = decoder.decode(msg.events, msg.time_base)
+            self._primed[topic] += 1
+            if len(events):
+                self._syncs[self._sync_group(topic)].observe_packet(m.stamp_ns(msg.header), events, source=topic)
+                used[topic] += 1
+
+    def time_offsets(self) -> dict[str, int | None]:
+        """ROS − sensor time offset (ns) of every event topic after priming (None: no events at all)."""
+        self._prime_clocks()
+        return {t: self._syncs[self._sync_group(t)].offset_ns for t in self.event_topics}
 
     # ------------------------------------------------------------------------------------------ content
     @property
@@ -226,7 +240,9 @@ class Recording:
 
     def items(self, topics=None) -> Iterator[RecordingItem]:
         """Every message of the chosen topics (all by default), decoded, in log-time order."""
-        offsets = self.time_offsets() if self.time == "ros" else {}
+        if self.time == "ros":
+            self._prime_clocks()
+        seen = {t: 0 for t in self.event_topics}
         decoders = {}
         infos: dict[str, object] = {}
         last_pair = None
@@ -236,13 +252,19 @@ class Recording:
             msgtype = conn.msgtype
             if msgtype in EVENT_TYPES:
                 msg = self._decode(conn, raw)
-                decoder = decoders.get(conn.topic)
+                topic = conn.topic
+                decoder = decoders.get(topic)
                 if decoder is None:
-                    decoder = decoders[conn.topic] = self._make_decoder(conn.topic, msg)
+                    decoder = decoders[topic] = self._make_decoder(topic, msg)
                 events = decoder.decode(msg.events, msg.time_base)
+                stamp = m.stamp_ns(msg.header)
                 if self.time == "ros" and len(events):
-                    events = events.shifted(offsets[conn.topic])
-                yield CameraEvents(self.cameras[conn.topic], conn.topic, m.stamp_ns(msg.header), int(msg.seq), events)
+                    sync = self._syncs[self._sync_group(topic)]
+                    if seen[topic] >= self._primed[topic]:  # primed packets were observed already
+                        sync.observe_packet(stamp, events, source=topic)
+                    events = Events(x=events.x, y=events.y, t=sync.to_ros(events.t), p=events.p)
+                seen[topic] += 1
+                yield CameraEvents(self.cameras[topic], topic, stamp, int(msg.seq), events)
             elif msgtype == m.POINT_CLOUD2:
                 msg = self._decode(conn, raw)
                 try:
