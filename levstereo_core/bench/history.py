@@ -1,8 +1,9 @@
 """EventHistory: append rate (Mev/s) and ``slice_by_count`` latency (n = 500 000 from a 5 000 000-event history).
 
 Appends are decoded-packet-sized batches (20 000 events, ~1 ms of a busy sensor) into a history of capacity
-5 000 000 that is already full, so every append also evicts and the buffer compacts periodically (the
-amortised cost is included). ``slice_by_count`` is timed at random request times inside the history; it
+5 000 000 in steady state: it is full, and every slot of its buffer has been written once (first-touch page
+faults excluded), so every append also evicts and the buffer compacts periodically (the amortised cost is
+included). ``slice_by_count`` is timed at random request times inside the history; it
 returns views, so its cost is two binary searches and four array views.
 """
 from __future__ import annotations
@@ -32,15 +33,17 @@ def run(quick: bool) -> list[BenchResult]:
     rng = np.random.default_rng(3)
     capacity = HISTORY_EVENTS
     hist = EventHistory(HistoryConfig(capacity=capacity, horizon_ns=0))
-    fill = _stream(capacity, rng)
-    for k in range(0, capacity, PACKET_EVENTS):
+    # fill the capacity and the headroom once (steady state: every buffer slot written, one compaction)
+    n_fill = capacity + int(capacity * hist.config.headroom) + PACKET_EVENTS
+    fill = _stream(n_fill, rng)
+    for k in range(0, n_fill, PACKET_EVENTS):
         hist.append(fill[k:k + PACKET_EVENTS])
     n_append = 2_000_000 if quick else 10_000_000
     more = _stream(n_append, rng, int(fill.t[-1]) + 1)
     packets = [more[k:k + PACKET_EVENTS] for k in range(0, n_append, PACKET_EVENTS)]
-    # warm-up (first-touch page faults of the buffer, kernel caches)
     for p in packets[:10]:
         hist.append(p)
+    compactions0 = hist.stats.compactions
     t0, c0 = time.perf_counter(), time.thread_time()
     for p in packets[10:]:
         hist.append(p)
@@ -64,7 +67,8 @@ def run(quick: bool) -> list[BenchResult]:
     return [
         BenchResult("history append", appended / wall / 1e6, "Mev/s", None, True,
                     f"{PACKET_EVENTS} events/batch into a full {capacity}-event history; "
-                    f"CPU-time rate {appended / cpu / 1e6:.0f} Mev/s; {hist.stats.compactions} compactions"),
+                    f"CPU-time rate {appended / cpu / 1e6:.0f} Mev/s; {hist.stats.compactions - compactions0} "
+                    "compactions"),
         BenchResult("history slice_by_count median", float(np.median(samples_ms)), "ms", TARGET_SLICE_MS, False,
                     f"n={SLICE_EVENTS} of {capacity}; p99 {np.percentile(samples_ms, 99):.3f} ms"),
     ]
