@@ -271,6 +271,9 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
     if disparity.ndim != 2 or disparity.shape != (height, width):
         raise VSHError(f"hints of shape {disparity.shape} do not match the stacks' (H, W) = {(height, width)}")
 
+    if left_in.size == 0:  # no channels (or pixels): nothing to hallucinate
+        out = (left_in.astype(np.float32), right_in.astype(np.float32))
+        return (out[0][0], out[1][0]) if squeeze else out
     need_minmax = not config.fixed_range and config.value_range == "minmax"
     fast = all(a.dtype == np.float32 and a.flags.c_contiguous for a in (left_in, right_in))
     if inplace:
@@ -290,7 +293,7 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
             np.copyto(left, left_in, casting="unsafe")
             np.copyto(right, right_in, casting="unsafe")
             need_minmax = False
-    if need_minmax and left.size:
+    if need_minmax:
         s_lo = min(_key_to_float(keys[0][0]), _key_to_float(keys[1][0]))
         s_hi = max(_key_to_float(keys[0][1]), _key_to_float(keys[1][1]))
     else:
