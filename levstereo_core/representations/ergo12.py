@@ -88,20 +88,27 @@ def _normalised_times(t):
     return ts
 
 
+# Columns of the per-pixel integer record (int32; indices are −1 when there is no such event).
+_LAST_OFF, _LAST_ON = 0, 1  # w0: index of the last OFF / ON event
+_N_OFF, _N_ON = 2, 3  # w0: OFF / ON counts
+_W1_LAST_OFF, _W1_ANY = 4, 5  # w1: index of the last OFF event, 1 if any event
+_W2_ANY_OFF, _W2_N_ON = 6, 7  # w2: 1 if any OFF event, ON count
+_W3_N_OFF = 8  # w3: OFF count
+_W6_N_OFF, _W6_N_ON = 9, 10  # w6: OFF / ON counts
+_INT_COLUMNS = 11
+# Columns of the per-pixel float64 record: sums in event order.
+_W2_SUM_ON, _W3_SUM_OFF, _W3_SQ_OFF = 0, 1, 2
+_FLOAT_COLUMNS = 3
+
+
 @kernel
-def _snapshot(state, rows, into, b):
-    """Copy the first ``rows`` rows of ``state`` (4, size) into ``into[b]`` (``into`` is (B, 4, size))."""
-    for c in range(4):
-        into[b, c, :rows] = state[c, :rows]
+def _ergo12_kernel(x, y, p, ts, height, width, normalize, ints, floats, out):
+    """All twelve channels into ``out`` (12, H·W) float32, all zeros on entry.
 
-
-# state rows: last OFF index, last ON index (−1: none), OFF count, ON count
-_LAST_OFF, _LAST_ON, _N_OFF, _N_ON = 0, 1, 2, 3
-
-
-@kernel
-def _ergo12_kernel(x, y, p, ts, height, width, normalize, out):
-    """All twelve channels into ``out`` (12, H·W) float32, all zeros on entry, from one forward pass."""
+    One forward pass fills, per pixel, the counts / last indices / ordered sums that the twelve triplets
+    need (``ints`` (H·W, 11) int32 and ``floats`` (H·W, 3) float64, uninitialised on entry: a row is
+    cleared when its pixel is first hit). Pixel-indexed rows keep events on nearby pixels in nearby memory.
+    """
     n = x.shape[0]
     npix = height * width
     third = n // 3
@@ -109,122 +116,102 @@ def _ergo12_kernel(x, y, p, ts, height, width, normalize, out):
     st4 = half  # suffix windows w4, w5, w6 (halving rule)
     st5 = st4 + half // 2
     st6 = st5 + (half // 2) // 2
-    # Pixels get compact rows in first-touch order, so "touched before event b" == "row < rows_at[b]".
-    size = min(npix, n)
-    slot = np.zeros(npix, np.int32)
-    pixel = np.empty(size, np.int64)
-    state = np.empty((4, size), np.int32)
-    on_sum_w2 = np.zeros(size, np.float64)  # ch6: Σ t_s of ON events in w2, in event order
-    off_sum_w3 = np.zeros(size, np.float64)  # ch1: Σ t_s and Σ t_s² of OFF events in w3
-    off_sq_w3 = np.zeros(size, np.float64)
-    # Snapshots of `state` taken just before events m, 2m, 3m and st6.
-    bounds = np.array([third, 2 * third, 3 * third, st6], np.int64)
-    snap = np.empty((4, 4, size), np.int32)  # only rows < rows_at[b] are ever read
-    rows_at = np.zeros(4, np.int64)
-    taken = np.zeros(4, np.bool_)
-    rows = 0
-    upcoming = bounds.min()
+    seen = np.zeros(npix, np.uint8)
+    pixel = np.empty(min(npix, n), np.int64)  # hit pixels in first-hit order
+    m = 0
     for i in range(n):
-        if i == upcoming:  # the boundaries are not sorted (st6 may lie before 3m)
-            for b in range(4):
-                if bounds[b] == i:
-                    _snapshot(state, rows, snap, b)
-                    rows_at[b] = rows
-                    taken[b] = True
-            upcoming = n
-            for b in range(4):
-                if not taken[b]:
-                    upcoming = min(upcoming, bounds[b])
         k = np.int64(y[i]) * width + np.int64(x[i])
-        r = slot[k] - 1
-        if r < 0:
-            r = rows
-            rows += 1
-            slot[k] = rows
-            pixel[r] = k
-            state[_LAST_OFF, r] = -1
-            state[_LAST_ON, r] = -1
-            state[_N_OFF, r] = 0
-            state[_N_ON, r] = 0
-        on = p[i] == 1
-        q = np.int64(p[i])
-        state[_LAST_OFF + q, r] = i
-        state[_N_OFF + q, r] += 1
-        if third <= i < 2 * third:
-            if on:
-                on_sum_w2[r] += np.float64(ts[i])
-        elif 2 * third <= i < 3 * third:
-            if not on:
+        if seen[k] == 0:
+            seen[k] = 1
+            pixel[m] = k
+            m += 1
+            for c in range(_INT_COLUMNS):
+                ints[k, c] = 0
+            ints[k, _LAST_OFF] = -1
+            ints[k, _LAST_ON] = -1
+            ints[k, _W1_LAST_OFF] = -1
+            for c in range(_FLOAT_COLUMNS):
+                floats[k, c] = 0.0
+        q = np.int64(p[i])  # 0 OFF, 1 ON
+        ints[k, _LAST_OFF + q] = i
+        ints[k, _N_OFF + q] += 1
+        if i < third:
+            ints[k, _W1_ANY] = 1
+            if q == 0:
+                ints[k, _W1_LAST_OFF] = i
+        elif i < 2 * third:
+            if q == 0:
+                ints[k, _W2_ANY_OFF] = 1
+            else:
+                ints[k, _W2_N_ON] += 1
+                floats[k, _W2_SUM_ON] += np.float64(ts[i])
+        elif i < 3 * third:
+            if q == 0:
                 v = np.float64(ts[i])
-                off_sum_w3[r] += v
-                off_sq_w3[r] += v * v
-    for b in range(4):
-        if not taken[b]:  # boundary at n
-            _snapshot(state, rows, snap, b)
-            rows_at[b] = rows
+                ints[k, _W3_N_OFF] += 1
+                floats[k, _W3_SUM_OFF] += v
+                floats[k, _W3_SQ_OFF] += v * v
+        if i >= st6:
+            ints[k, _W6_N_OFF + q] += 1
 
-    # Per-row channel values (float64, as the official code), then scaling and scattered writes.
-    last_off = state[_LAST_OFF, :rows]
-    last_on = state[_LAST_ON, :rows]
-    n_off = state[_N_OFF, :rows]
-    n_on = state[_N_ON, :rows]
-    v = np.empty(rows, np.float64)
-    full = rows == npix
-    # ch0 (w0, polarity, variance): mean(p²) − mean(p)² with mean(p²) = c / c
-    for r in range(rows):
-        c = np.float64(n_on[r] + n_off[r])
-        mean = np.float64(n_on[r] - n_off[r]) / c
-        v[r] = c / c - mean * mean
-    _scale_and_write(out[0], pixel, v, rows, full, normalize)
-    # ch1 (w3, timestamp_neg, variance)
-    for r in range(rows):
-        c = np.float64(_before(snap, 2, _N_OFF, r, rows_at, 0) - _before(snap, 1, _N_OFF, r, rows_at, 0))
-        mean = off_sum_w3[r] / c if c > 0 else 0.0
-        v[r] = off_sq_w3[r] / c - mean * mean if c > 0 else 0.0
-    _scale_and_write(out[1], pixel, v, rows, full, normalize)
-    # ch2 (w2, count_neg, mean): an OFF event in [m, 2m), i.e. the last OFF before 2m is at m or later
-    for r in range(rows):
-        v[r] = 1.0 if _before(snap, 1, _LAST_OFF, r, rows_at, -1) >= third else 0.0
-    _scale_and_write(out[2], pixel, v, rows, full, normalize)
-    # ch3 (w6, polarity, sum) and ch5 (w6, count, sum): counts since st6
-    for r in range(rows):
-        v[r] = np.float64((n_on[r] - _before(snap, 3, _N_ON, r, rows_at, 0))
-                          - (n_off[r] - _before(snap, 3, _N_OFF, r, rows_at, 0)))
-    _scale_and_write(out[3], pixel, v, rows, full, normalize)
-    for r in range(rows):
-        v[r] = np.float64((n_on[r] - _before(snap, 3, _N_ON, r, rows_at, 0))
-                          + (n_off[r] - _before(snap, 3, _N_OFF, r, rows_at, 0)))
-    _scale_and_write(out[5], pixel, v, rows, full, normalize)
-    # ch4 / ch7 (w5, count_pos / count_neg, mean): the pixel's last ON / OFF event lies in the suffix
-    for r in range(rows):
-        v[r] = 1.0 if last_on[r] >= st5 else 0.0
-    _scale_and_write(out[4], pixel, v, rows, full, normalize)
-    for r in range(rows):
-        v[r] = 1.0 if last_off[r] >= st5 else 0.0
-    _scale_and_write(out[7], pixel, v, rows, full, normalize)
-    # ch6 (w2, timestamp_pos, mean)
-    for r in range(rows):
-        c = np.float64(_before(snap, 1, _N_ON, r, rows_at, 0) - _before(snap, 0, _N_ON, r, rows_at, 0))
-        v[r] = on_sum_w2[r] / c if c > 0 else 0.0
-    _scale_and_write(out[6], pixel, v, rows, full, normalize)
-    # ch8 (w1, timestamp_neg, max): times are non-decreasing, so the max is the last OFF event's time
-    for r in range(rows):
-        i = _before(snap, 0, _LAST_OFF, r, rows_at, -1)
-        v[r] = np.float64(ts[i]) if i >= 0 else 0.0
-    _scale_and_write(out[8], pixel, v, rows, full, normalize)
-    # ch9 (w0, timestamp_pos, max)
-    for r in range(rows):
-        v[r] = np.float64(ts[last_on[r]]) if last_on[r] >= 0 else 0.0
-    _scale_and_write(out[9], pixel, v, rows, full, normalize)
-    # ch10 (w4, timestamp, max)
-    for r in range(rows):
-        i = max(last_on[r], last_off[r])
-        v[r] = np.float64(ts[i]) if i >= st4 else 0.0
-    _scale_and_write(out[10], pixel, v, rows, full, normalize)
-    # ch11 (w1, count, mean): touched before event m
-    for r in range(rows):
-        v[r] = 1.0 if r < rows_at[0] else 0.0
-    _scale_and_write(out[11], pixel, v, rows, full, normalize)
+    # Channel values of the hit pixels (float64, as the official code), then scaling and scattered writes.
+    full = m == npix
+    v = np.empty(m, np.float64)
+    for channel in range(CHANNELS):
+        _triplet_values(channel, ints, floats, pixel, m, ts, st4, st5, v)
+        _scale_and_write(out[channel], pixel, v, m, full, normalize)
+
+
+@kernel
+def _triplet_values(channel, a, f, pixel, m, ts, st4, st5, v):
+    """``v[r]`` = value of channel ``channel`` (see CHANNEL_TRIPLETS) at hit pixel ``pixel[r]``."""
+    if channel == 0:  # w0 polarity variance: mean(p²) − mean(p)², mean(p²) = c / c
+        for r in range(m):
+            k = pixel[r]
+            c = np.float64(a[k, _N_ON] + a[k, _N_OFF])
+            mean = np.float64(a[k, _N_ON] - a[k, _N_OFF]) / c
+            v[r] = c / c - mean * mean
+    elif channel == 1:  # w3 timestamp_neg variance
+        for r in range(m):
+            k = pixel[r]
+            c = np.float64(a[k, _W3_N_OFF])
+            mean = f[k, _W3_SUM_OFF] / c if c > 0 else 0.0
+            v[r] = f[k, _W3_SQ_OFF] / c - mean * mean if c > 0 else 0.0
+    elif channel == 2:  # w2 count_neg mean (occupancy)
+        for r in range(m):
+            v[r] = 1.0 if a[pixel[r], _W2_ANY_OFF] else 0.0
+    elif channel == 3:  # w6 polarity sum
+        for r in range(m):
+            v[r] = np.float64(a[pixel[r], _W6_N_ON] - a[pixel[r], _W6_N_OFF])
+    elif channel == 4:  # w5 count_pos mean: the pixel's last ON event lies in the suffix
+        for r in range(m):
+            v[r] = 1.0 if a[pixel[r], _LAST_ON] >= st5 else 0.0
+    elif channel == 5:  # w6 count sum
+        for r in range(m):
+            v[r] = np.float64(a[pixel[r], _W6_N_ON] + a[pixel[r], _W6_N_OFF])
+    elif channel == 6:  # w2 timestamp_pos mean
+        for r in range(m):
+            k = pixel[r]
+            c = np.float64(a[k, _W2_N_ON])
+            v[r] = f[k, _W2_SUM_ON] / c if c > 0 else 0.0
+    elif channel == 7:  # w5 count_neg mean
+        for r in range(m):
+            v[r] = 1.0 if a[pixel[r], _LAST_OFF] >= st5 else 0.0
+    elif channel == 8:  # w1 timestamp_neg max: times are non-decreasing, the max is the last OFF event's
+        for r in range(m):
+            i = a[pixel[r], _W1_LAST_OFF]
+            v[r] = np.float64(ts[i]) if i >= 0 else 0.0
+    elif channel == 9:  # w0 timestamp_pos max
+        for r in range(m):
+            i = a[pixel[r], _LAST_ON]
+            v[r] = np.float64(ts[i]) if i >= 0 else 0.0
+    elif channel == 10:  # w4 timestamp max
+        for r in range(m):
+            i = max(a[pixel[r], _LAST_ON], a[pixel[r], _LAST_OFF])
+            v[r] = np.float64(ts[i]) if i >= st4 else 0.0
+    else:  # channel 11: w1 count mean (occupancy)
+        for r in range(m):
+            v[r] = 1.0 if a[pixel[r], _W1_ANY] else 0.0
 
 
 @kernel
@@ -254,18 +241,16 @@ def _scale_and_write(plane, pixel, v, rows, full, normalize):
             plane[pixel[r]] = np.float32(v[r] - low)
 
 
-@kernel
-def _before(snap, b, column, r, rows_at, missing):
-    """``state[column, r]`` as it was just before boundary ``b`` (``missing`` if the row did not exist yet)."""
-    return np.int64(snap[b, column, r]) if r < rows_at[b] else np.int64(missing)
-
-
 def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ERGO12Config()) -> np.ndarray:
     """(12, height, width) float32: the ERGO-12 channels of :data:`CHANNEL_TRIPLETS`."""
     window = check_window(events, height, width)
     if window.n == 0:
         return np.zeros((CHANNELS, height, width), np.float32)
-    out = np.zeros((CHANNELS, int(height) * int(width)), np.float32)
+    npix = int(height) * int(width)
+    # Large buffers come from numpy (huge-page backed), not from inside the kernel.
+    out = np.zeros((CHANNELS, npix), np.float32)
+    ints = np.empty((npix, _INT_COLUMNS), np.int32)
+    floats = np.empty((npix, _FLOAT_COLUMNS), np.float64)
     ts = _normalised_times(events.t)
-    _ergo12_kernel(events.x, events.y, events.p, ts, int(height), int(width), bool(config.normalize), out)
+    _ergo12_kernel(events.x, events.y, events.p, ts, int(height), int(width), bool(config.normalize), ints, floats, out)
     return out.reshape(CHANNELS, height, width)
