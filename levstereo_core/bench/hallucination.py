@@ -6,7 +6,9 @@
   the two output copies (the API default), in place, and with the voxel-grid percentile range.
 * Projection of a 30 000-point cloud to a 480×640 hint map: target ≤ 2 ms.
 
-Inputs are synthetic and seeded; timings are medians (see ``bench.timing``).
+Inputs are synthetic and seeded; timings are medians (see ``bench.timing``). BTH and VSH are memory-bound (the
+merged streams / stacks must be written), so each comes with a "memcpy floor" reference line measured in the
+same run: on a machine whose memory bandwidth is shared, compare against it rather than the absolute number.
 """
 from __future__ import annotations
 
@@ -60,6 +62,12 @@ def run(quick: bool) -> list[BenchResult]:
     results = []
 
     gen = np.random.default_rng(0)
+    # memory-bandwidth floor of any materialising BTH: copy both streams once (what the merge must write)
+    bufs = [np.empty_like(a) for ev in (left, right) for a in (ev.x, ev.y, ev.t, ev.p)]
+    srcs = [a for ev in (left, right) for a in (ev.x, ev.y, ev.t, ev.p)]
+    ms = time_call_ms(lambda: [np.copyto(d, s) for d, s in zip(bufs, srcs)], repeat=repeat)
+    results.append(BenchResult("reference: copy both event streams (memcpy floor)", ms, "ms",
+                               note=f"{n_events}+{n_events} events"))
     ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=BTHConfig(), rng=gen), repeat=repeat)
     results.append(BenchResult("BTH repeated B=12 K=2 3x3, merge included", ms, "ms", target=2.0,
                                note=f"{n_events}+{n_events} events, 3000 hints"))
@@ -71,6 +79,9 @@ def run(quick: bool) -> list[BenchResult]:
     channels = 12
     stack_l = rng.random((channels, HEIGHT, WIDTH), dtype=np.float32)
     stack_r = rng.random((channels, HEIGHT, WIDTH), dtype=np.float32)
+    out_l, out_r = np.empty_like(stack_l), np.empty_like(stack_r)
+    ms = time_call_ms(lambda: (np.copyto(out_l, stack_l), np.copyto(out_r, stack_r)), repeat=repeat)
+    results.append(BenchResult("reference: copy both stacks (memcpy floor)", ms, "ms", note="12x480x640"))
     ms = time_call_ms(lambda: vsh(stack_l, stack_r, hints, rng=gen), repeat=repeat)
     results.append(BenchResult("VSH 3x3 alpha=0.5 splatting, min/max range, copies", ms, "ms", target=2.0,
                                note="12x480x640, 3000 hints"))
