@@ -168,34 +168,37 @@ def value_range(left_stack: np.ndarray, right_stack: np.ndarray, config: VSHConf
 def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
     """Blend the patterns into ``left``/``right`` (C, H, W) float32 in place. ``values`` (n, C, 1 or P²) float64.
 
-    Hints in the given (row-major) order, then channels, then patch rows and columns (the official order; it
-    matters where splatted right-view writes of neighbouring patch columns overlap). Arithmetic in float64,
+    Per channel, hints in the given (row-major) order, then patch rows and columns. The official loop is
+    hint-major (hint, then channel), but channels never interact, so sweeping one channel plane at a time gives
+    bit-identical results with far better memory locality (one plane pair stays in cache while the sweep moves
+    down the rows; hint-major order touches 12 planes per hint). The patch order within a hint is kept: it
+    matters where splatted right-view writes of neighbouring patch columns overlap. Arithmetic in float64,
     stored as float32, like the official numba code.
     """
     channels, height, width = left.shape
     per_pixel = values.shape[2] > 1
     side = 2 * half + 1
     beta = 1.0 - alpha
-    for i in range(xs.shape[0]):
-        x = np.int64(xs[i])
-        y = np.int64(ys[i])
-        dval = np.float64(ds[i])
-        d = np.int64(np.rint(dval))
-        d0 = np.int64(np.floor(dval))
-        d1 = np.int64(np.ceil(dval))
-        f = dval - d0
-        g = 1.0 - f
-        occ = occluded[i]
-        y_lo = max(y - half, 0)
-        y_hi = min(y + half, height - 1)
-        x_lo = max(x - half, 0)
-        x_hi = min(x + half, width - 1)
-        # the right column whose bounds decide the case; fix of the official bug: without splatting the
-        # official code checks x − floor(D) + dx but writes x − round(D) + dx (possibly column −1)
-        shift = d0 if splatting else d
-        for j in range(channels):
-            lj = left[j]
-            rj = right[j]
+    for j in range(channels):
+        lj = left[j]
+        rj = right[j]
+        for i in range(xs.shape[0]):
+            x = np.int64(xs[i])
+            y = np.int64(ys[i])
+            dval = np.float64(ds[i])
+            d = np.int64(np.rint(dval))
+            d0 = np.int64(np.floor(dval))
+            d1 = np.int64(np.ceil(dval))
+            f = dval - d0
+            g = 1.0 - f
+            occ = occluded[i]
+            y_lo = max(y - half, 0)
+            y_hi = min(y + half, height - 1)
+            x_lo = max(x - half, 0)
+            x_hi = min(x + half, width - 1)
+            # the right column whose bounds decide the case; fix of the official bug: without splatting the
+            # official code checks x − floor(D) + dx but writes x − round(D) + dx (possibly column −1)
+            shift = d0 if splatting else d
             for ly in range(y_lo, y_hi + 1):
                 lrow = lj[ly]
                 rrow = rj[ly]
