@@ -216,6 +216,35 @@ def test_lidar_agrees_with_ground_truth_disparity():
     assert np.median(err) < 0.1 and np.mean(err < 0.5) > 0.9  # off only at depth edges (pixel quantisation)
 
 
+def test_view_stamp_centres_the_in_image_points_on_t_z():
+    cal = StereoCalibration.from_focal_baseline(80, 60, 100.0, 0.6)
+    renderer = Renderer(make_scene(np.random.default_rng(2), focal_px=100.0, image_width=80, texture_size=64), cal)
+    still = Trajectory(translation_m=0.0, rotation_deg=0.0)
+    model = LidarModel(lines=16, azimuth_resolution_deg=0.5, range_noise_m=0.0)
+    T = lidar_mount(0.6)
+    start = model.sweep(renderer, still, T, 0, np.random.default_rng(0))
+    view = model.sweep(renderer, still, T, 0, np.random.default_rng(0), stamp_ns=model.view_time_ns)
+    assert model.view_time_ns == 50_000_000  # the head points forward half a sweep after the cut at 180°
+    np.testing.assert_allclose(view.time, start.time - 0.05, atol=1e-6)
+    in_view = np.abs(np.degrees(np.arctan2(view.xyz[:, 1], view.xyz[:, 0]))) < 20
+    assert np.abs(view.time[in_view]).max() < 0.006
+
+
+def test_offset_ground_truth_frames_follow_each_scan():
+    cfg = SimConfig(**SMALL, duration_s=0.3, gt_offsets_ms=(3.0, 61.0))
+    items = run(cfg)
+    scans = [it.t_ns for it in items if isinstance(it, LidarScan)]
+    gts = [it.t_ns for it in items if isinstance(it, DisparityFrame)]
+    assert [t - cfg.ros_start_ns for t in scans] == [0, 100_000_000, 200_000_000]
+    for t in scans:
+        for offset in (3_000_000, 61_000_000):
+            if t + offset - cfg.ros_start_ns <= cfg.duration_ns:
+                assert t + offset in gts
+    assert gts == sorted(gts) and [it.index for it in items if isinstance(it, DisparityFrame)] == list(range(len(gts)))
+    with pytest.raises(ValueError, match="gt_offsets_ms"):
+        SimConfig(**SMALL, gt_offsets_ms=(150.0,))
+
+
 # ---------------------------------------------------------------------------------------------- whole runs
 def test_simulation_is_deterministic_under_a_seed():
     cfg = SimConfig(**SMALL, duration_s=0.25, seed=7)

@@ -8,6 +8,7 @@ Every field of :class:`~levstereo_core.sim.recording.SimConfig` is a flag (``--w
 from __future__ import annotations
 
 import argparse
+import typing
 import sys
 import time
 
@@ -30,6 +31,10 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         help_text = f"{description} (default: {default})"
         if typ is bool:
             group.add_argument(*flags, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        elif typing.get_origin(typ) is tuple:
+            (inner, *_rest) = typing.get_args(typ)
+            group.add_argument(*flags, dest=name, type=inner, nargs="*", default=None, help=help_text,
+                               metavar=name.split("_")[0].upper())
         else:
             group.add_argument(*flags, dest=name, type=typ, default=None, choices=choices, help=help_text,
                                metavar=None if choices else name.split("_")[0].upper())
@@ -40,6 +45,7 @@ def config_from_args(args: argparse.Namespace):
     from levstereo_core.sim.recording import SimConfig
 
     values = {name: getattr(args, name) for name, *_ in field_specs(SimConfig) if getattr(args, name, None) is not None}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     return SimConfig(**values)
 
 

@@ -10,7 +10,8 @@ that hit nothing, produce no point (as drivers drop them). Like the ``velodyne_p
 
 Points come out firing by firing, lasers in the hardware firing order, with the fields real drivers publish:
 ``x, y, z, intensity`` (float32; intensity is the surface albedo on a 0–255 scale), ``ring`` (uint16, 0 = lowest
-beam) and ``time`` (float32 seconds since the sweep start, which is the header stamp).
+beam) and ``time`` (float32 seconds relative to the header stamp: the sweep start, or — the simulator's default — the
+moment the head points along the camera's view, so that a scan stamped ``t_z`` shows the scene at ``t_z``).
 
 LiDAR frame: REP-103 (x forward, y left, z up). The mounting ``T_cam_lidar`` (LiDAR → rectified left camera)
 puts the sensor ``mount_height_m`` above the cameras, centred between them, slightly behind, with a small tilt.
@@ -102,6 +103,12 @@ class LidarModel:
         return int(round(1e9 / self.rate_hz))
 
     @property
+    def view_time_ns(self) -> int:
+        """Time from the sweep start until the head points along ``view_direction_deg`` (the camera's view)."""
+        turn = (self.cut_angle_deg - self.view_direction_deg) % 360.0  # clockwise degrees to travel
+        return int(round(turn / 360.0 * self.period_ns))
+
+    @property
     def firings_per_sweep(self) -> int:
         return int(round(360.0 / self.azimuth_resolution_deg))
 
@@ -115,11 +122,13 @@ class LidarModel:
         return j[keep], np.mod(azimuth[keep] + 180.0, 360.0) - 180.0
 
     def sweep(self, renderer: Renderer, trajectory: Trajectory, T_cam_lidar: np.ndarray, start_ns: int,
-              rng: np.random.Generator) -> LidarScan:
-        """One sweep starting at recording time ``start_ns``, which becomes the record's ``t_ns``.
+              rng: np.random.Generator, stamp_ns: int | None = None) -> LidarScan:
+        """One sweep starting at recording time ``start_ns``, stamped ``stamp_ns`` (default: the start).
 
-        The caller adds its clock offset to ``t_ns`` (see :mod:`levstereo_core.sim.recording`).
+        Per-point ``time`` is relative to the stamp (negative for points fired before it). The caller adds its
+        clock offset to ``t_ns`` (see :mod:`levstereo_core.sim.recording`).
         """
+        stamp_ns = int(start_ns) if stamp_ns is None else int(stamp_ns)
         n = self.firings_per_sweep
         j, az_deg = self.firing_azimuths_deg()
         period_s = self.period_ns * 1e-9
@@ -147,7 +156,8 @@ class LidarModel:
 
         xyz = (dirs_l.reshape(-1, 3) * noisy[:, None])[keep].astype(np.float32)
         ring = np.broadcast_to(order[None, :], (az.size, elev.size)).reshape(-1)[keep].astype(np.uint16)
-        time = np.broadcast_to(t_rel[:, None], (az.size, elev.size)).reshape(-1)[keep].astype(np.float32)
+        t_stamp = t_rel - (stamp_ns - int(start_ns)) * 1e-9
+        time = np.broadcast_to(t_stamp[:, None], (az.size, elev.size)).reshape(-1)[keep].astype(np.float32)
         intensity = np.round(255.0 * albedo[keep]).astype(np.float32)
-        return LidarScan(t_ns=int(start_ns), xyz=xyz, intensity=intensity, ring=ring, time=time,
+        return LidarScan(t_ns=stamp_ns, xyz=xyz, intensity=intensity, ring=ring, time=time,
                          source="levstereo synth")

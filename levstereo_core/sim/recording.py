@@ -4,11 +4,13 @@
 
 * :class:`EventChunk` — the events of one camera over ``[t_start_ns, t_end_ns)`` (key ``t_start_ns``), one chunk
   per camera per 10 ms block, time-sorted, ROS time;
-* :class:`~levstereo_core.datasets.records.LidarScan` — one sweep (key ``t_ns``, the sweep start, ROS time),
-  with per-point ``time`` in seconds since ``t_ns``;
+* :class:`~levstereo_core.datasets.records.LidarScan` — one sweep (key ``t_ns``, its stamp, ROS time: by default
+  the moment the head crosses the cameras' view, see ``lidar_stamp``), with per-point ``time`` in seconds
+  relative to ``t_ns``;
 * :class:`~levstereo_core.datasets.records.DisparityFrame` — ground-truth left disparity ``f·b / z`` from the
   rendered depth (key ``t_ns``), at ``gt_rate_hz``, starting one GT period after the start, rounded to
-  ``gt_resolution_px`` (1/256 px by default, DSEC's resolution; 0 = exact).
+  ``gt_resolution_px`` (1/256 px by default, DSEC's resolution; 0 = exact), plus frames at each scan stamp +
+  ``gt_offsets_ms`` for the time-misaligned LiDAR experiment.
 
 Clocks. Recording time τ runs from 0. The cameras share one sensor clock (a hardware-synchronised pair) that
 reads ``sensor_start_us`` µs at τ = 0, and ROS time is ``ros_start_ns + τ``; hence
@@ -86,11 +88,16 @@ class SimConfig:
     lidar_azimuth_resolution_deg: float = param(0.2, "azimuth step between firings in degrees")
     lidar_range_noise_m: float = param(0.02, "standard deviation of the range noise in metres")
     lidar_max_range_m: float = param(100.0, "maximum range in metres")
-    lidar_time_offset_s: float = param(0.0, "start of the first sweep in seconds (sweeps at offset + k / rate)")
+    lidar_time_offset_s: float = param(0.0, "stamp of the first sweep in seconds (sweeps stamped offset + k / rate)")
+    lidar_stamp: str = param("view", "what a sweep's stamp t_z marks: 'view' = the head crossing the cameras' view "
+                             "(the in-image points are centred on t_z, like de-skewed DSEC hints), 'start' = the "
+                             "sweep start (Ouster / Velodyne-driver convention)", choices=("view", "start"))
     lidar_view_width_deg: float = param(360.0, "azimuth width kept around the forward direction (driver crop)")
     lidar_mount_height_m: float = param(0.25, "LiDAR height above the cameras in metres")
     # ground truth
     gt_rate_hz: float = param(10.0, "ground-truth disparity frames per second")
+    gt_offsets_ms: tuple[float, ...] = param((), "extra GT frames at each scan stamp + these offsets (ms), for the "
+                                             "time-misaligned LiDAR sweep of `levstereo eval --offsets-ms`")
     gt_resolution_px: float = param(1.0 / 256.0, "GT disparity rounded to multiples of this (DSEC stores 1/256 px); "
                                     "0 = exact f*b/z")
     # clocks
@@ -114,6 +121,8 @@ class SimConfig:
             raise ValueError("sensor_start_us and ros_start_ns must be >= 0")
         if self.gt_resolution_px < 0:
             raise ValueError(f"gt_resolution_px must be >= 0, got {self.gt_resolution_px}")
+        if any(not 0 <= o < 1000.0 / self.lidar_rate_hz for o in self.gt_offsets_ms):
+            raise ValueError(f"gt_offsets_ms must lie in [0, LiDAR period), got {self.gt_offsets_ms}")
         if self.refractory_us < 0:
             raise ValueError(f"refractory_us must be >= 0, got {self.refractory_us}")
 
@@ -197,10 +206,22 @@ class Simulation:
         return np.arange(p, self.config.duration_ns + 1, p, dtype=np.int64)
 
     def scan_times_ns(self) -> np.ndarray:
-        """Recording times τ (ns) at which sweeps start, within [0, duration)."""
+        """Recording times τ (ns) of the sweep stamps, within [0, duration)."""
         period = self.lidar.period_ns
         offset = int(round(self.config.lidar_time_offset_s * 1e9)) % period
         return np.arange(offset, self.config.duration_ns, period, dtype=np.int64)
+
+    def sweep_start_ns(self, stamp_ns: int) -> int:
+        """Recording time at which the sweep stamped ``stamp_ns`` starts (see ``SimConfig.lidar_stamp``)."""
+        return int(stamp_ns) - (self.lidar.view_time_ns if self.config.lidar_stamp == "view" else 0)
+
+    def offset_gt_times_ns(self) -> np.ndarray:
+        """Recording times τ (ns) of the extra GT frames at scan stamp + each of ``gt_offsets_ms``, not
+        coinciding with a regular GT frame, within (0, duration]."""
+        regular = set(int(t) for t in self.gt_times_ns())
+        extra = {int(t) + int(round(o * 1e6)) for t in self.scan_times_ns() for o in self.config.gt_offsets_ms}
+        return np.array(sorted(t for t in extra if 0 < t <= self.config.duration_ns and t not in regular),
+                        dtype=np.int64)
 
     def ground_truth(self, depth: np.ndarray) -> np.ndarray:
         """(H, W) float32 left disparity ``f·b / z`` of a rendered depth map (0 where nothing was hit), rounded to
@@ -224,6 +245,7 @@ class Simulation:
         lidar_rng = np.random.default_rng(self._lidar_seed)
         scan_times = list(self.scan_times_ns())
         gt_times = set(int(t) for t in self.gt_times_ns())
+        offset_gt_times = list(self.offset_gt_times_ns())
         gt_index = 0
         ros0 = self.start_ns
 
@@ -249,11 +271,25 @@ class Simulation:
                 for cam in CAMERAS:
                     events = futures[cam].result()
                     yield EventChunk(cam, ros0 + T, ros0 + T + BLOCK_NS, events.shifted(ros0))
+                # scans and offset GT frames inside this block, in time order (scans first on ties)
+                inside: list = []
                 while scan_times and scan_times[0] < T + BLOCK_NS:
-                    scan = self.lidar.sweep(self.renderer, self.trajectory, cal.T_cam_lidar, int(scan_times.pop(0)),
-                                            lidar_rng)
-                    yield LidarScan(t_ns=ros0 + scan.t_ns, xyz=scan.xyz, intensity=scan.intensity, ring=scan.ring,
-                                    time=scan.time, source=scan.source)
+                    stamp = int(scan_times.pop(0))
+                    inside.append((stamp, 0, stamp))
+                while offset_gt_times and offset_gt_times[0] < T + BLOCK_NS:
+                    t_gt = int(offset_gt_times.pop(0))
+                    inside.append((t_gt, 1, t_gt))
+                for _key, kind, t in sorted(inside):
+                    if kind == 0:
+                        scan = self.lidar.sweep(self.renderer, self.trajectory, cal.T_cam_lidar,
+                                                self.sweep_start_ns(t), lidar_rng, stamp_ns=t)
+                        yield LidarScan(t_ns=ros0 + scan.t_ns, xyz=scan.xyz, intensity=scan.intensity,
+                                        ring=scan.ring, time=scan.time, source=scan.source)
+                    else:
+                        left_pose = self.rig.camera_poses(self.trajectory.pose(t * 1e-9))[0]
+                        _, depth = self.renderer.render(left_pose)
+                        yield DisparityFrame(index=gt_index, t_ns=ros0 + t, disparity=self.ground_truth(depth))
+                        gt_index += 1
                 if T + BLOCK_NS in gt_times:
                     yield DisparityFrame(index=gt_index, t_ns=ros0 + T + BLOCK_NS,
                                          disparity=self.ground_truth(cameras["left"].depth))
