@@ -16,6 +16,7 @@ both streams have passed t_d. Unservable requests are refused with a logged reas
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import deque
@@ -28,6 +29,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
@@ -44,7 +46,8 @@ from levstereo_core.timesync import ClockSync, TimeSyncConfig
 from levstereo_ros import qos
 from levstereo_core.visualize import colorize_disparity
 from levstereo_ros.conversions import (ConversionError, array_to_image, camera_info_arrays, cloud_fields,
-                                       image_to_array, make_disparity_image, packet_fields, stamp_to_ns)
+                                       image_to_array, make_disparity_image, packet_fields, parse_event_packet,
+                                       stamp_to_ns)
 from levstereo_ros.hints import HintError, HintProjector, HintsConfig
 from levstereo_ros.params import as_dict, declare_and_read
 from levstereo_ros.runtime import Counters, Throttle, run
@@ -74,15 +77,22 @@ class FusionNodeConfig:
     backbone: str = param("classical", "stereo backbone (its settings: <backbone>.*)", choices=BACKBONE_NAMES)
     frame_id: str = param("", "frame_id of the outputs (empty: the left camera info's)")
     wait_for_events_ms: float = param(250.0, "a request waits at most this long (wall) for both streams to pass t_d")
+    scan_wait_ms: float = param(0.0, "a request also waits at most this long (wall) for a scan at or after t_d, so "
+                                "that the latest scan at or before t_d is known (0: use what has arrived)")
     max_lead_ms: float = param(1000.0, "refuse a t_d more than this ahead of the newest packet of either stream")
     request_queue: int = param(4, "pending requests; when full the oldest is refused (inference cannot keep up)")
     time_jump_threshold_ns: int = param(1_000_000_000, "stamps stepping back by more than this reset the histories")
     rectify_events: bool = param(True, "rectify events with the camera infos' K, D, R, P (identity maps skipped)")
     scan_buffer: int = param(16, "LiDAR scans kept to pick the latest at or before t_d")
     event_queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "subscription queue of each event topic")
+    inbox_capacity: int = param(4000, "packets per camera waiting for the ingest thread; beyond, the oldest are "
+                                "dropped and counted (bounded memory when ingestion falls behind)")
+    ingest_batch: int = param(64, "packets per camera decoded together when ingestion is behind")
     diagnostics_period_s: float = param(1.0, "period of /diagnostics")
     warn_period_s: float = param(5.0, "a repeated warning is logged at most once per this many seconds")
     warm_up: bool = param(True, "run one tiny request at start-up so the numba kernels are loaded before serving")
+    inference_nice: int = param(10, "nice increment of the inference thread (and the numba threads it starts), so "
+                                "that ingestion keeps up when the CPU is short (0: same priority)")
 
 
 class _Stats:
@@ -102,6 +112,27 @@ class _Stats:
                 return float("nan"), float("nan"), float("nan")
             a = np.asarray(self._v)
         return float(a[-1]), float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def warm_up_ingest(events, height: int, width: int) -> None:
+    """Load the ingest kernels (both decoders, history merge, clock sync, LiDAR projection) before the first
+    packet: loading them inside the first callback stalls the executor long enough to drop packets."""
+    from levstereo_core.calibration import StereoCalibration
+    from levstereo_core.codecs import make_decoder, make_encoder
+    from levstereo_core.geometry import project_scan
+
+    for encoding in ("mono", "evt3"):
+        payload, time_base = make_encoder(encoding, width, height).encode_packet(events)
+        make_decoder(encoding, width, height).decode(payload, time_base)
+    history = EventHistory(HistoryConfig(capacity=4 * len(events)))
+    history.append(events[len(events) // 2:])
+    history.append(events[: len(events) // 2])  # a late batch: the merge kernel
+    history.slice_by_count(int(events.t[-1]) + 1, len(events) // 2)
+    sync = ClockSync()
+    sync.observe_packet(int(events.t[0]) + 1000, events, "left")
+    sync.to_sensor(int(events.t[-1]) + 1000)
+    calib = StereoCalibration.from_focal_baseline(width, height, 100.0, 0.5)
+    project_scan(np.array([[0.0, 0.0, 5.0], [0.1, 0.0, 4.0]]), calib, 0)
 
 
 def _history_counts(history) -> dict[str, int]:
@@ -172,6 +203,9 @@ class FusionNode(Node):
         self._requests: deque = deque()
         self._cv = threading.Condition()
         self._ingested = threading.Condition()
+        self._inbox = {side: deque(maxlen=max(1, self.cfg.inbox_capacity)) for side in ("left", "right")}
+        self._inbox_cv = threading.Condition()
+        self._overflow_reported = 0
         self._stop = threading.Event()
         self._ready = threading.Event()
         self.latency_ms = _Stats()
@@ -183,10 +217,11 @@ class FusionNode(Node):
         # ---- ROS interfaces
         ev_qos = qos.event_qos(self.cfg.event_queue_depth)
         groups = {side: MutuallyExclusiveCallbackGroup() for side in ("left", "right")}
+        # raw: the serialized bytes go straight to the ingest thread (no message object per packet)
         self.create_subscription(EventPacket, "events/left", lambda m: self._on_packet("left", m), ev_qos,
-                                 callback_group=groups["left"])
+                                 callback_group=groups["left"], raw=True)
         self.create_subscription(EventPacket, "events/right", lambda m: self._on_packet("right", m), ev_qos,
-                                 callback_group=groups["right"])
+                                 callback_group=groups["right"], raw=True)
         misc = MutuallyExclusiveCallbackGroup()
         lidar = MutuallyExclusiveCallbackGroup()
         for side in ("left", "right"):
@@ -217,8 +252,15 @@ class FusionNode(Node):
             post_callback=self._on_clock_jump)
         self._worker = threading.Thread(target=self._work, name="inference", daemon=True)
         self._worker.start()
+        self._ingester = threading.Thread(target=self._ingest_loop, name="ingest", daemon=True)
+        self._ingester.start()
         self.log.info(f"fusion {as_dict(self.fusion_config)}; backbone {self.cfg.backbone}; "
                       f"hints from {self.cfg.hints_source}; timer {self.cfg.rate_hz} Hz")
+
+    def _vsh_for_pipeline(self):
+        """Untouched vsh.* parameters let the pipeline pick the protocol's value range for the representation
+        (percentile for voxel grids), exactly as offline evaluation does; changed ones are used as given."""
+        return None if self.vsh_config == VSHConfig() else self.vsh_config
 
     def _wall_clock(self):
         from rclpy.clock import Clock, ClockType
@@ -253,34 +295,80 @@ class FusionNode(Node):
         self.log.warning(f"histories reset: {reason}")
 
     # ------------------------------------------------------------------------------------------- ingest
-    def _on_packet(self, side: str, msg: EventPacket) -> None:
+    def _on_packet(self, side: str, raw: bytes) -> None:
+        """Executor callback: hand the serialized packet to the ingest thread (never blocks, never decodes)."""
+        box = self._inbox[side]
+        with self._inbox_cv:
+            if len(box) >= box.maxlen:
+                self.counters.add("inbox_overflow")  # the oldest packet is dropped: the ingest thread is behind
+            box.append(raw)
+            self._inbox_cv.notify()
+
+    def _ingest_loop(self) -> None:
+        """Ingest thread: drain the inboxes in batches → parse → decode (runs) → clock sync → rectify → history."""
+        while not self._stop.is_set():
+            with self._inbox_cv:
+                if not any(self._inbox.values()):
+                    self._inbox_cv.wait(timeout=0.1)
+                    continue
+                batches = {}
+                for side, box in self._inbox.items():
+                    n = min(len(box), self.cfg.ingest_batch)
+                    batches[side] = [box.popleft() for _ in range(n)]
+            if self.counters.get("inbox_overflow") > self._overflow_reported:
+                self._overflow_reported = self.counters.get("inbox_overflow")
+                self._problem("inbox_overflows", "ingestion is behind the packet rate: oldest packets dropped "
+                                                 f"({self._overflow_reported} so far)")
+            for side, raws in batches.items():
+                if raws:
+                    try:
+                        self._ingest(side, raws)
+                    except Exception as exc:  # a bad batch must never stop ingestion
+                        self._problem("ingest_errors", f"{side}: packets dropped: {exc!r}", len(raws))
+            with self._ingested:
+                self._ingested.notify_all()
+
+    def _parse(self, side: str, raw: bytes):
+        try:
+            return parse_event_packet(raw)
+        except ConversionError:
+            try:  # not the CDR layout this parser reads (another rmw, big endian): let rclpy do it
+                return packet_fields(deserialize_message(raw, EventPacket))
+            except Exception as exc:
+                self._problem("malformed_messages", f"{side}: undecodable EventPacket message dropped: {exc}")
+                return None
+
+    def _ingest(self, side: str, raws: list) -> None:
         cam = self._cams[side]
-        fields = packet_fields(msg)
+        fields = [f for f in (self._parse(side, raw) for raw in raws) if f is not None]
         info = self._infos.get(side)
         expected = (int(info.width), int(info.height)) if info is not None else None
-        outcome = cam.stream.accept(fields, expected)
-        if outcome.reset:
-            self._reset_all(outcome.reset_reason)
-            outcome.reset = False
-        for key, text in outcome.problems:
-            self._problem(key, text, outcome.gap if key == "seq_gaps" else 1)
-        self.counters.add(f"packets_{side}")
-        if not outcome.accepted:
-            self.counters.add("packets_refused")
-            return
-        events = outcome.events
         with self._state:
-            if len(events):
-                update = self._sync.observe_packet(fields.stamp_ns, events, side)
+            runs = cam.stream.accept_batch(fields, expected)
+        for run in runs:
+            if run.reset:
+                self._reset_all(run.reset_reason)
+            for key, text, amount in run.problems:
+                self._problem(key, text, amount)
+            self.counters.add(f"packets_{side}", run.packets + run.refused)
+            if run.refused:
+                self.counters.add("packets_refused", run.refused)
+            if run.packets:
+                self._store(side, cam, run)
+
+    def _store(self, side: str, cam, run) -> None:
+        events = run.events
+        with self._state:
+            newest = run.last_stamp_ns  # ROS time: a packet, even an empty one, says the stream got that far
+            if len(run.first_events):
+                update = self._sync.observe_packet(run.first_stamp_ns, run.first_events, side)
                 if update.reset:
                     self._reset_all(f"{side}: sensor time went back (camera restarted or recording looped)",
                                     keep_sync=True)
                 elif not update.accepted:
                     self.counters.add("timesync_outliers")
-            # header stamps are ROS time: a packet, even an empty one, says the stream got that far
-            newest = fields.stamp_ns
-            if len(events) and self._sync.is_locked:
-                newest = max(newest, int(self._sync.to_ros(int(events.t[-1]))))
+                # the run's last event in ROS time, from its first packet's stamp (no per-packet conversion)
+                newest = max(newest, run.first_stamp_ns + run.last_event_offset_ns)
             if cam.rectifier is not None and len(events):
                 events = self._rectify(cam.rectifier, events)
             before = _history_counts(cam.history)
@@ -297,16 +385,13 @@ class FusionNode(Node):
             after = _history_counts(cam.history)
             cam.watermark_ns = newest if cam.watermark_ns is None else max(cam.watermark_ns, newest)
             cam.events_since += len(events)
-            cam.packets_since += 1
-        late = after["late"] - before["late"]
-        dropped = after["dropped"] - before["dropped"]
-        if late:
+            cam.packets_since += run.packets
+        if after["late"] > before["late"]:
             self.counters.add("late_packets")
+        dropped = after["dropped"] - before["dropped"]
         if dropped:
             self._problem("late_events_dropped", f"{side}: {dropped} late events older than the history horizon "
                                                  f"dropped", dropped)
-        with self._ingested:
-            self._ingested.notify_all()
 
     @staticmethod
     def _rectify(rectifier, events):
@@ -331,7 +416,7 @@ class FusionNode(Node):
             self._calibration = calib
             try:
                 self._pipeline = FusionPipeline(self.fusion_config, calib.height, calib.width, self.backbone,
-                                                bth_config=self.bth_config, vsh_config=self.vsh_config)
+                                                bth_config=self.bth_config, vsh_config=self._vsh_for_pipeline())
             except (ValueError, ConfigError) as exc:
                 self._problem("config_errors", f"cannot build the fusion pipeline: {exc}")
                 self._pipeline = None
@@ -356,6 +441,8 @@ class FusionNode(Node):
             self._last_scan_t = hints.t_z
             self._scans.add(hints)
         self.counters.add("scans")
+        with self._ingested:
+            self._ingested.notify_all()
         if self.cfg.serve_on_scan:
             self._enqueue(hints.t_z, "scan")
 
@@ -424,7 +511,18 @@ class FusionNode(Node):
             marks = [c.watermark_ns for c in self._cams.values()]
         return all(m is not None and m >= t_d for m in marks)
 
+    def _scans_passed(self, t_d: int) -> bool:
+        with self._state:
+            return self._last_scan_t is not None and self._last_scan_t >= t_d
+
     def _work(self) -> None:
+        # Lower this thread's scheduling priority before it starts numba's worker pool (threads inherit it):
+        # when CPU is short, packets are ingested first and requests wait, never the other way round.
+        if self.cfg.inference_nice > 0 and hasattr(os, "setpriority"):
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(self.cfg.inference_nice))
+            except OSError as exc:
+                self.log.warning(f"could not lower the inference thread's priority: {exc}")
         if self.cfg.warm_up:
             self._warm_up()
         self._ready.set()
@@ -458,8 +556,9 @@ class FusionNode(Node):
             hints = np.zeros((h, w), np.float32)
             hints[::6, 20::10] = 4.0
             pipeline = FusionPipeline(self.fusion_config, h, w, self.backbone, bth_config=self.bth_config,
-                                      vsh_config=self.vsh_config)
+                                      vsh_config=self._vsh_for_pipeline())
             pipeline.run(left, right, HintMap(disparity=hints, t_z=9_000_000), 10_000_000)
+            warm_up_ingest(left[:200], h, w)
         except Exception as exc:
             self.log.warning(f"warm-up failed (requests will compile on first use): {exc!r}")
             return
@@ -473,6 +572,11 @@ class FusionNode(Node):
                 break
             with self._ingested:
                 self._ingested.wait(timeout=min(remaining, 0.02))
+        if self.cfg.scan_wait_ms > 0 and self.fusion_config.method != "none" and self.cfg.hints_source != "none":
+            deadline = wall + self.cfg.scan_wait_ms / 1e3
+            while not self._stop.is_set() and not self._scans_passed(t_d) and time.monotonic() < deadline:
+                with self._ingested:
+                    self._ingested.wait(timeout=min(max(deadline - time.monotonic(), 0.001), 0.02))
         with self._state:
             pipeline, calib = self._pipeline, self._calibration
             if pipeline is None:
@@ -596,9 +700,14 @@ class FusionNode(Node):
         with self._cv:
             self._cv.notify_all()
         self._worker.join(timeout=10.0)
+        self._ingester.join(timeout=5.0)
         c = self.counters.snapshot()
+        _, inf50, inf99 = self.inference_ms.summary()
+        _, lat50, lat99 = self.latency_ms.summary()
         print(f"[fusion_node] served {c.get('requests_served', 0)} requests, refused {c.get('requests_refused', 0)}, "
-              f"fallbacks {c.get('fallbacks', 0)}", flush=True)
+              f"fallbacks {c.get('fallbacks', 0)}; inference p50 {inf50:.0f} ms p99 {inf99:.0f} ms, request latency "
+              f"p50 {lat50:.0f} ms p99 {lat99:.0f} ms; packets lost {c.get('seq_gaps', 0)}, scans {c.get('scans', 0)}",
+              flush=True)
 
 
 def main(args=None) -> int:

@@ -51,7 +51,22 @@ class LidarNode(Node):
         from rclpy.clock import Clock, ClockType
 
         self.create_timer(1.0, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._warm_up()
         self.get_logger().info(f"hints {as_dict(self.config)}")
+
+    def _warm_up(self) -> None:
+        """Load the parser and projection kernels now, not inside the first scan's callback."""
+        import numpy as np
+
+        from levstereo_core.calibration import StereoCalibration
+        from levstereo_core.geometry import project_scan
+        from levstereo_ros.conversions import make_point_cloud
+
+        cloud = cloud_fields(make_point_cloud(np.array([[0.0, 0.0, 5.0]]), stamp_ns=0))
+        from levstereo_ros.hints import parse_cloud_points
+
+        points = parse_cloud_points(cloud)
+        project_scan(points, StereoCalibration.from_focal_baseline(64, 48, 50.0, 0.5), 0)
 
     def _problem(self, key: str, text: str, amount: int = 1) -> None:
         self.counters.add(key, amount)

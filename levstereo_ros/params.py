@@ -145,7 +145,8 @@ def parameter_file_text(node_name: str, sections: Iterable[tuple[str, type]], *,
     lines = [f"# {line}".rstrip() for line in header.strip().splitlines()] if header else []
     lines += [f"{node_name}:", "  ros__parameters:"]
     for prefix, config_type in sections:
-        lines.append(f"    # --- {_name(prefix, '*')}: {config_type.__module__}.{config_type.__name__}")
+        lines.append(f"    # --- {_name(prefix, '*') if prefix else 'node settings'}: "
+                     f"{config_type.__module__}.{config_type.__name__}")
         own = overrides.get(prefix, {})
         for name, _typ, default, description, choices in field_specs(config_type):
             value = _ros_value(own.get(name, default))

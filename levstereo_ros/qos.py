@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data)
 
-EVENT_QUEUE_DEPTH = 200  # ~0.2 s of 1 ms packets
+EVENT_QUEUE_DEPTH = 500  # ~0.5 s of 1 ms packets
 
 
 def sensor_qos(depth: int = 5) -> QoSProfile:

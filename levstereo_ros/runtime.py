@@ -1,12 +1,19 @@
 """How every levstereo node process starts, spins and stops (one node per process).
 
 ``run(NodeClass)`` initialises rclpy with its SIGINT/SIGTERM handlers (both shut the context down), spins the
-node in a ``MultiThreadedExecutor`` so that ingest callbacks and request callbacks run in parallel, and on the
-way out calls the node's ``close()`` (stop worker threads, write result files) before destroying it. A
-configuration error at start-up is logged and gives exit status 2; a clean shutdown gives 0.
+node and on the way out calls the node's ``close()`` (stop worker threads, write result files) before
+destroying it. A configuration error at start-up is logged and gives exit status 2; a clean shutdown gives 0.
+
+Executor. rclpy's Python executors cost 0.3–0.7 ms of interpreter time per callback (measured here: a
+``MultiThreadedExecutor`` takes ~1 500 EventPackets/s, a ``SingleThreadedExecutor`` ~2 500), far below two
+cameras' 1 ms packets (2 000/s at the least). rclpy's C++ ``EventsExecutor`` (``rclpy.experimental``, shipped
+with Jazzy) dispatches ~27 000/s, so it is the default; long work never runs in a callback anyway (the fusion
+node infers in a thread of its own). ``LEVSTEREO_EXECUTOR=multi_threaded`` (or ``single_threaded``) selects a
+Python executor instead, with the nodes' callback groups letting ingest and requests run in parallel.
 """
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -60,6 +67,28 @@ class Counters:
             return dict(self._values)
 
 
+EXECUTORS = ("events", "multi_threaded", "single_threaded")
+
+
+def make_executor(num_threads: int = 4):
+    """The executor named by ``LEVSTEREO_EXECUTOR`` (default ``events``; see the module docstring)."""
+    kind = os.environ.get("LEVSTEREO_EXECUTOR", "events")
+    if kind not in EXECUTORS:
+        raise ConfigError(f"LEVSTEREO_EXECUTOR={kind!r}: choose one of {', '.join(EXECUTORS)}")
+    if kind == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:  # an rclpy without it: the fastest Python executor
+            kind = "single_threaded"
+        else:
+            return EventsExecutor()
+    if kind == "single_threaded":
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor()
+    return MultiThreadedExecutor(num_threads=num_threads)
+
+
 def run(node_factory: Callable[[], "rclpy.node.Node"], args=None, *, num_threads: int = 4) -> int:
     """Create the node, spin it until SIGINT/SIGTERM (or its ``done`` future completes), close it; the exit status."""
     rclpy.init(args=args)
@@ -68,17 +97,17 @@ def run(node_factory: Callable[[], "rclpy.node.Node"], args=None, *, num_threads
     try:
         try:
             node = node_factory()
+            executor = make_executor(num_threads)
         except ConfigError as exc:
             rclpy.logging.get_logger("levstereo").error(f"invalid configuration: {exc}")
             return 2
-        executor = MultiThreadedExecutor(num_threads=num_threads)
         executor.add_node(node)
         done = getattr(node, "done", None)  # an rclpy Future a node completes when it is finished (replay)
         try:
-            if done is not None:
-                executor.spin_until_future_complete(done)
-            else:
-                executor.spin()
+            # spin_once in a loop, not spin(): the EventsExecutor's spin() does not return when a signal
+            # shuts the context down (checked with rclpy 9 / Jazzy), spin_once does.
+            while rclpy.ok() and not (done is not None and done.done()):
+                executor.spin_once(timeout_sec=0.1)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:

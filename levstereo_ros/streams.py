@@ -1,8 +1,8 @@
 """Per-camera packet bookkeeping of the fusion node (ROS-free): decoders, sequence gaps, time jumps, bad input.
 
-:class:`PacketStream` turns the fields of one camera's EventPackets (see ``conversions.packet_fields``) into
+:class:`PacketStream` turns the fields of one camera's EventPackets (``conversions.PacketFields``) into
 decoded events in *sensor* time, using the core's decoders (``levstereo_core.codecs``), and says what went
-wrong with each packet instead of raising:
+wrong instead of raising:
 
 - unknown encoding, impossible geometry, a size that does not match the camera info → the packet is refused;
 - truncated payloads, unsupported evt3 words, events outside the sensor → decoded as far as possible (the
@@ -11,13 +11,18 @@ wrong with each packet instead of raising:
   jumping back by more than ``time_jump_threshold_ns`` (a looping bag, a clock reset) → a *reset*: fresh
   decoder, and the caller resets the histories;
 - a change of encoding or size in a running stream gets a fresh decoder.
+
+Packets are taken in batches (:meth:`PacketStream.accept_batch`): consecutive packets with one decoder form a
+*run* decoded with one ``decode_packets`` call, which keeps the per-packet interpreter cost small when packets
+arrive at kHz rates. The first packet of each run is decoded on its own so its first event can be paired
+with its stamp for the clock sync.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 from levstereo_core.codecs import CodecError, UnknownEncodingError, make_decoder
-from levstereo_core.events import Events
+from levstereo_core.events import Events, concatenate
 
 _STAT_PROBLEMS = (  # DecoderStats counter -> (problem key, text)
     ("trailing_bytes", "truncated_payload", "{n} trailing bytes of an incomplete word ignored"),
@@ -27,19 +32,25 @@ _STAT_PROBLEMS = (  # DecoderStats counter -> (problem key, text)
 
 
 @dataclass
-class PacketOutcome:
-    """What one packet gave: sensor-time events (possibly empty) and the problems seen."""
+class Run:
+    """Consecutive accepted packets of one stream decoded together (sensor-time events), and what happened
+    before and while taking them."""
 
-    events: Events
-    accepted: bool = True  # False: the packet was refused entirely
-    reset: bool = False  # time went backwards or the driver restarted: histories must be reset
+    reset: bool = False  # time went backwards / driver restarted before this run: reset the histories first
     reset_reason: str = ""
-    gap: int = 0  # packets missing before this one (seq gap)
-    problems: list[tuple[str, str]] = field(default_factory=list)  # (counter key, human-readable reason)
+    packets: int = 0
+    first_stamp_ns: int = 0  # stamp of the first packet ...
+    first_events: Events = field(default_factory=Events.empty)  # ... and its events (clock-sync pairing)
+    events: Events = field(default_factory=Events.empty)  # every event of the run, the first packet's included
+    last_stamp_ns: int = 0
+    last_event_offset_ns: int = 0  # last event time minus the first packet's first event time
+    problems: list[tuple[str, str, int]] = field(default_factory=list)  # (counter key, reason, amount)
+    refused: int = 0
+    _fields: list = field(default_factory=list, repr=False)
 
 
 class PacketStream:
-    """One camera's packet stream. Not thread-safe: feed it from one callback group."""
+    """One camera's packet stream. Not thread-safe: feed it from one thread."""
 
     def __init__(self, name: str, *, time_jump_threshold_ns: int = 1_000_000_000):
         self.name = name
@@ -50,7 +61,6 @@ class PacketStream:
         self._last_stamp: int | None = None
         self.packets = 0
         self.events = 0
-        self.last_stamp_ns: int | None = None
 
     def reset(self) -> None:
         """Forget decoder state, sequence and stamp history (the next packet starts a new stream)."""
@@ -59,65 +69,121 @@ class PacketStream:
         self._last_seq = None
         self._last_stamp = None
 
-    def accept(self, fields, expected_size: tuple[int, int] | None = None) -> PacketOutcome:
-        """Decode one packet (``conversions.PacketFields``); ``expected_size`` = (width, height) of the camera info."""
-        out = PacketOutcome(events=Events.empty())
-        w, h = int(fields.width), int(fields.height)
-        stamp, seq = int(fields.stamp_ns), int(fields.seq)
-        # Sequence and stamp bookkeeping first: a packet that is refused below still arrived (it is no gap).
-        # Time going backwards / driver restart is detected before decoding so the fresh decoder gets this packet.
+    # ------------------------------------------------------------------------------------------ checks
+    def _reset_reason(self, f) -> str:
+        """Why this packet starts the stream over (stamp jumped back, or a restarted driver), or ''."""
+        stamp, seq = int(f.stamp_ns), int(f.seq)
         if self._last_stamp is not None and stamp < self._last_stamp - self.time_jump_threshold_ns:
-            out.reset, out.reset_reason = True, (f"{self.name}: packet stamp jumped back by "
-                                                 f"{(self._last_stamp - stamp) / 1e9:.3f} s")
-        elif self._last_seq is not None and seq < self._last_seq and self._last_stamp is not None \
+            return f"{self.name}: packet stamp jumped back by {(self._last_stamp - stamp) / 1e9:.3f} s"
+        if self._last_seq is not None and seq < self._last_seq and self._last_stamp is not None \
                 and stamp < self._last_stamp:
-            out.reset, out.reset_reason = True, f"{self.name}: seq went back from {self._last_seq} to {seq} (restart)"
-        if out.reset:
-            self.reset()
+            return f"{self.name}: seq went back from {self._last_seq} to {seq} (restart)"
+        return ""
+
+    def _sequence(self, f, run: Run) -> None:
+        """Sequence / stamp bookkeeping of one packet (a refused packet still arrived: it is no gap)."""
+        stamp, seq = int(f.stamp_ns), int(f.seq)
         if self._last_seq is not None:
             if seq > self._last_seq + 1:
-                out.gap = seq - self._last_seq - 1
-                out.problems.append(("seq_gaps", f"{self.name}: {out.gap} packet(s) lost before seq {seq}"))
+                gap = seq - self._last_seq - 1
+                run.problems.append(("seq_gaps", f"{self.name}: {gap} packet(s) lost before seq {seq}", gap))
             elif seq <= self._last_seq:
-                out.problems.append(("out_of_order_packets",
-                                     f"{self.name}: seq {seq} after {self._last_seq} (duplicate or out of order)"))
+                run.problems.append(("out_of_order_packets",
+                                     f"{self.name}: seq {seq} after {self._last_seq} (duplicate or out of order)", 1))
         if self._last_seq is None or seq > self._last_seq:
             self._last_seq = seq
         self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
-        self.last_stamp_ns = self._last_stamp
+
+    def _refusal(self, f, expected_size) -> tuple[str, str] | None:
+        """Why a packet cannot be decoded (None if it can); switches the decoder on a format change."""
+        w, h = int(f.width), int(f.height)
         if expected_size is not None and (w, h) != tuple(expected_size):
-            out.accepted = False
-            out.problems.append(("resolution_mismatch", f"{self.name}: packet is {w}x{h} but the camera info says "
-                                                        f"{expected_size[0]}x{expected_size[1]}; packet dropped"))
-            return out
-        key = (fields.encoding, w, h)
-        if key != self._key:
-            try:
-                decoder = make_decoder(fields.encoding, w, h)
-            except UnknownEncodingError as exc:
-                out.accepted = False
-                out.problems.append(("unknown_encoding", f"{self.name}: {exc}; packet dropped"))
-                return out
-            except CodecError as exc:
-                out.accepted = False
-                out.problems.append(("bad_geometry", f"{self.name}: {exc}; packet dropped"))
-                return out
-            if self._key is not None:
-                out.problems.append(("format_changes", f"{self.name}: stream changed from {self._key} to {key}"))
-            self._decoder, self._key = decoder, key
+            return ("resolution_mismatch", f"{self.name}: packet is {w}x{h} but the camera info says "
+                                           f"{expected_size[0]}x{expected_size[1]}; packet dropped")
+        key = (f.encoding, w, h)
+        if key == self._key:
+            return None
+        try:
+            decoder = make_decoder(f.encoding, w, h)
+        except UnknownEncodingError as exc:
+            return ("unknown_encoding", f"{self.name}: {exc}; packet dropped")
+        except CodecError as exc:
+            return ("bad_geometry", f"{self.name}: {exc}; packet dropped")
+        self._decoder, self._key = decoder, key
+        return None
+
+    # ------------------------------------------------------------------------------------------ decoding
+    def _decode(self, run: Run) -> None:
+        fields = run._fields
+        if not fields:
+            return
         stats = self._decoder.stats
         before = {name: getattr(stats, name) for name, _, _ in _STAT_PROBLEMS}
+        w, h = self._key[1], self._key[2]
         try:
-            events = self._decoder.decode(fields.payload, fields.time_base)
+            first = self._decoder.decode(fields[0].payload, fields[0].time_base)
+            rest = self._decoder.decode_packets([f.payload for f in fields[1:]], [f.time_base for f in fields[1:]]) \
+                if len(fields) > 1 else Events.empty()
         except CodecError as exc:  # decoders are non-strict; anything left is still a reason, not a crash
-            out.accepted = False
-            out.problems.append(("decode_errors", f"{self.name}: {exc}; packet dropped"))
-            return out
+            run.problems.append(("decode_errors", f"{self.name}: {exc}; {len(fields)} packet(s) dropped", len(fields)))
+            run.refused += len(fields)
+            run._fields = []
+            return
         for name, problem, text in _STAT_PROBLEMS:
             n = getattr(stats, name) - before[name]
             if n:
-                out.problems.append((problem, f"{self.name}: " + text.format(n=n, w=w, h=h)))
-        out.events = events
-        self.packets += 1
-        self.events += len(events)
-        return out
+                run.problems.append((problem, f"{self.name}: " + text.format(n=n, w=w, h=h), n))
+        run.first_stamp_ns = int(fields[0].stamp_ns)
+        run.first_events = first
+        run.events = concatenate([first, rest])
+        run.last_stamp_ns = max(int(f.stamp_ns) for f in fields)
+        if len(run.events) and len(first):
+            run.last_event_offset_ns = int(run.events.t[-1]) - int(first.t[0])
+        run.packets = len(fields)
+        run._fields = []
+        self.packets += run.packets
+        self.events += len(run.events)
+
+    def accept_batch(self, fields_list, expected_size: tuple[int, int] | None = None) -> list[Run]:
+        """Check and decode packets in arrival order; returns the runs (a new run starts at a reset or a decoder
+        change). ``expected_size`` is the camera info's (width, height), if known."""
+        runs: list[Run] = []
+        run = Run()
+        for f in fields_list:
+            reason = self._reset_reason(f)
+            if reason:
+                self._decode(run)
+                runs.append(run)
+                self.reset()
+                run = Run(reset=True, reset_reason=reason)
+            if run._fields and (f.encoding, int(f.width), int(f.height)) != self._key:
+                self._decode(run)  # the packets so far belong to the current decoder
+                runs.append(run)
+                run = Run()
+            self._sequence(f, run)
+            key_before = self._key
+            refusal = self._refusal(f, expected_size)
+            if refusal is not None:
+                run.problems.append((*refusal, 1))
+                run.refused += 1
+                continue
+            if key_before is not None and self._key != key_before:
+                run.problems.append(("format_changes", f"{self.name}: stream changed from {key_before} to "
+                                                       f"{self._key}", 1))
+            run._fields.append(f)
+        self._decode(run)
+        runs.append(run)
+        return [r for r in runs if r.packets or r.problems or r.reset or r.refused]
+
+    def accept(self, fields, expected_size: tuple[int, int] | None = None) -> Run:
+        """One packet (a batch of one): its single run (empty events if it was refused)."""
+        runs = self.accept_batch([fields], expected_size)
+        if not runs:
+            return Run()
+        if len(runs) == 1:
+            return runs[0]
+        merged = runs[-1]
+        merged.reset = any(r.reset for r in runs)
+        merged.reset_reason = next((r.reset_reason for r in runs if r.reset), "")
+        merged.problems = [p for r in runs for p in r.problems]
+        return merged
