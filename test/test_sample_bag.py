@@ -59,7 +59,8 @@ def test_lidar_and_ground_truth(sample):
     rings = np.concatenate([s.ring for s in scans])
     assert set(np.unique(rings).tolist()) == set(range(16))
     for s in scans:
-        assert 0 <= s.time.min() and s.time.max() < 0.1
+        # 120° crop around the view, stamped when the head points along it: within ±1/6 of a sweep
+        assert -0.0167 < s.time.min() < 0 < s.time.max() < 0.0167
     for g in gts:
         assert g.disparity.shape == (240, 320) and g.disparity.min() > 0 and g.disparity.max() < 80
 
