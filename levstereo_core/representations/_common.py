@@ -146,13 +146,14 @@ def relative_us(t, t0):
     return np.float64(t - t0) / 1000.0
 
 
-@kernel
-def last_event_index(x, y, height, width):
-    """Per pixel (flat ``y·width + x``) 1 + the index of its last event, int32 (0 = no event).
+# Buffers larger than a few hundred kB are allocated with numpy by the Python wrappers and passed to the
+# kernels: numpy reuses freed memory (and huge pages), while allocations inside numba kernels take fresh
+# pages each call, and first-touch page faults then cost more than the work itself.
 
-    This is the official "last write wins" of ``put`` with time-sorted events, made explicit.
-    """
-    last = np.zeros(height * width, np.int32)
+
+@kernel
+def last_event_index(x, y, width, last):
+    """Fill ``last`` (int32 per flat pixel ``y·width + x``, all 0 on entry) with 1 + the index of the pixel's
+    last event (0 = no event): the official "last write wins" of ``put`` with time-sorted events, explicit."""
     for i in range(x.shape[0]):
         last[np.int64(y[i]) * width + np.int64(x[i])] = i + 1
-    return last

@@ -75,17 +75,16 @@ def window_bounds(n: int) -> list[tuple[int, int]]:
 
 
 @kernel
-def _normalised_times(t):
-    """float32 ``t_s`` per event: float32(t_us) / float32(T1_us − T0_us) (official float32 arithmetic)."""
+def _normalised_times(t, ts):
+    """float32 ``t_s`` per event into ``ts``: float32(t_us) / float32(T1_us − T0_us) (official float32)."""
     n = t.shape[0]
     t0 = t[0]
     duration = np.float32(relative_us(t[n - 1], t0))
-    ts = np.zeros(n, np.float32)
     if duration == 0:
-        return ts
+        ts[:] = 0.0
+        return
     for i in range(n):
         ts[i] = np.float32(relative_us(t[i], t0)) / duration
-    return ts
 
 
 # Columns of the per-pixel integer record (int32; indices are −1 when there is no such event).
@@ -102,12 +101,14 @@ _FLOAT_COLUMNS = 3
 
 
 @kernel
-def _ergo12_kernel(x, y, p, ts, height, width, normalize, ints, floats, out):
+def _ergo12_kernel(x, y, p, ts, height, width, normalize, ints, floats, seen, pixel, values, out):
     """All twelve channels into ``out`` (12, H·W) float32, all zeros on entry.
 
     One forward pass fills, per pixel, the counts / last indices / ordered sums that the twelve triplets
     need (``ints`` (H·W, 11) int32 and ``floats`` (H·W, 3) float64, uninitialised on entry: a row is
     cleared when its pixel is first hit). Pixel-indexed rows keep events on nearby pixels in nearby memory.
+    Scratch: ``seen`` uint8 per pixel (zeros on entry), ``pixel`` int64 and ``values`` (12, ·) float64 with
+    room for min(H·W, n) hit pixels.
     """
     n = x.shape[0]
     npix = height * width
@@ -116,8 +117,6 @@ def _ergo12_kernel(x, y, p, ts, height, width, normalize, ints, floats, out):
     st4 = half  # suffix windows w4, w5, w6 (halving rule)
     st5 = st4 + half // 2
     st6 = st5 + (half // 2) // 2
-    seen = np.zeros(npix, np.uint8)
-    pixel = np.empty(min(npix, n), np.int64)  # hit pixels in first-hit order
     m = 0
     for i in range(n):
         k = np.int64(y[i]) * width + np.int64(x[i])
@@ -125,13 +124,13 @@ def _ergo12_kernel(x, y, p, ts, height, width, normalize, ints, floats, out):
             seen[k] = 1
             pixel[m] = k
             m += 1
-            for c in range(_INT_COLUMNS):
-                ints[k, c] = 0
+            for col in range(_INT_COLUMNS):
+                ints[k, col] = 0
             ints[k, _LAST_OFF] = -1
             ints[k, _LAST_ON] = -1
             ints[k, _W1_LAST_OFF] = -1
-            for c in range(_FLOAT_COLUMNS):
-                floats[k, c] = 0.0
+            for col in range(_FLOAT_COLUMNS):
+                floats[k, col] = 0.0
         q = np.int64(p[i])  # 0 OFF, 1 ON
         ints[k, _LAST_OFF + q] = i
         ints[k, _N_OFF + q] += 1
@@ -154,64 +153,50 @@ def _ergo12_kernel(x, y, p, ts, height, width, normalize, ints, floats, out):
         if i >= st6:
             ints[k, _W6_N_OFF + q] += 1
 
-    # Channel values of the hit pixels (float64, as the official code), then scaling and scattered writes.
+    # Visit the hit pixels in raster order, so the record reads and the channel writes below stream
+    # through memory instead of jumping in first-hit order.
+    m = 0
+    for k in range(npix):
+        if seen[k]:
+            pixel[m] = k
+            m += 1
+    # One sweep over the records computes all twelve values (float64, as the official code); the records
+    # are streamed once, not once per channel.
+    for r in range(m):
+        k = pixel[r]
+        # ch0 (w0, polarity, variance): mean(p²) − mean(p)² with mean(p²) = c / c
+        cnt = np.float64(ints[k, _N_ON] + ints[k, _N_OFF])
+        mean = np.float64(ints[k, _N_ON] - ints[k, _N_OFF]) / cnt
+        values[0, r] = cnt / cnt - mean * mean
+        # ch1 (w3, timestamp_neg, variance)
+        cnt = np.float64(ints[k, _W3_N_OFF])
+        mean = floats[k, _W3_SUM_OFF] / cnt if cnt > 0 else 0.0
+        values[1, r] = floats[k, _W3_SQ_OFF] / cnt - mean * mean if cnt > 0 else 0.0
+        # ch2 (w2, count_neg, mean): occupancy
+        values[2, r] = 1.0 if ints[k, _W2_ANY_OFF] else 0.0
+        # ch3 (w6, polarity, sum) and ch5 (w6, count, sum)
+        values[3, r] = np.float64(ints[k, _W6_N_ON] - ints[k, _W6_N_OFF])
+        values[5, r] = np.float64(ints[k, _W6_N_ON] + ints[k, _W6_N_OFF])
+        # ch4 / ch7 (w5, count_pos / count_neg, mean): the pixel's last ON / OFF event lies in the suffix
+        values[4, r] = 1.0 if ints[k, _LAST_ON] >= st5 else 0.0
+        values[7, r] = 1.0 if ints[k, _LAST_OFF] >= st5 else 0.0
+        # ch6 (w2, timestamp_pos, mean)
+        cnt = np.float64(ints[k, _W2_N_ON])
+        values[6, r] = floats[k, _W2_SUM_ON] / cnt if cnt > 0 else 0.0
+        # ch8 (w1, timestamp_neg, max): times are non-decreasing, so the max is the last OFF event's time
+        e = ints[k, _W1_LAST_OFF]
+        values[8, r] = np.float64(ts[e]) if e >= 0 else 0.0
+        # ch9 (w0, timestamp_pos, max)
+        e = ints[k, _LAST_ON]
+        values[9, r] = np.float64(ts[e]) if e >= 0 else 0.0
+        # ch10 (w4, timestamp, max)
+        e = max(ints[k, _LAST_ON], ints[k, _LAST_OFF])
+        values[10, r] = np.float64(ts[e]) if e >= st4 else 0.0
+        # ch11 (w1, count, mean): occupancy
+        values[11, r] = 1.0 if ints[k, _W1_ANY] else 0.0
     full = m == npix
-    v = np.empty(m, np.float64)
     for channel in range(CHANNELS):
-        _triplet_values(channel, ints, floats, pixel, m, ts, st4, st5, v)
-        _scale_and_write(out[channel], pixel, v, m, full, normalize)
-
-
-@kernel
-def _triplet_values(channel, a, f, pixel, m, ts, st4, st5, v):
-    """``v[r]`` = value of channel ``channel`` (see CHANNEL_TRIPLETS) at hit pixel ``pixel[r]``."""
-    if channel == 0:  # w0 polarity variance: mean(p²) − mean(p)², mean(p²) = c / c
-        for r in range(m):
-            k = pixel[r]
-            c = np.float64(a[k, _N_ON] + a[k, _N_OFF])
-            mean = np.float64(a[k, _N_ON] - a[k, _N_OFF]) / c
-            v[r] = c / c - mean * mean
-    elif channel == 1:  # w3 timestamp_neg variance
-        for r in range(m):
-            k = pixel[r]
-            c = np.float64(a[k, _W3_N_OFF])
-            mean = f[k, _W3_SUM_OFF] / c if c > 0 else 0.0
-            v[r] = f[k, _W3_SQ_OFF] / c - mean * mean if c > 0 else 0.0
-    elif channel == 2:  # w2 count_neg mean (occupancy)
-        for r in range(m):
-            v[r] = 1.0 if a[pixel[r], _W2_ANY_OFF] else 0.0
-    elif channel == 3:  # w6 polarity sum
-        for r in range(m):
-            v[r] = np.float64(a[pixel[r], _W6_N_ON] - a[pixel[r], _W6_N_OFF])
-    elif channel == 4:  # w5 count_pos mean: the pixel's last ON event lies in the suffix
-        for r in range(m):
-            v[r] = 1.0 if a[pixel[r], _LAST_ON] >= st5 else 0.0
-    elif channel == 5:  # w6 count sum
-        for r in range(m):
-            v[r] = np.float64(a[pixel[r], _W6_N_ON] + a[pixel[r], _W6_N_OFF])
-    elif channel == 6:  # w2 timestamp_pos mean
-        for r in range(m):
-            k = pixel[r]
-            c = np.float64(a[k, _W2_N_ON])
-            v[r] = f[k, _W2_SUM_ON] / c if c > 0 else 0.0
-    elif channel == 7:  # w5 count_neg mean
-        for r in range(m):
-            v[r] = 1.0 if a[pixel[r], _LAST_OFF] >= st5 else 0.0
-    elif channel == 8:  # w1 timestamp_neg max: times are non-decreasing, the max is the last OFF event's
-        for r in range(m):
-            i = a[pixel[r], _W1_LAST_OFF]
-            v[r] = np.float64(ts[i]) if i >= 0 else 0.0
-    elif channel == 9:  # w0 timestamp_pos max
-        for r in range(m):
-            i = a[pixel[r], _LAST_ON]
-            v[r] = np.float64(ts[i]) if i >= 0 else 0.0
-    elif channel == 10:  # w4 timestamp max
-        for r in range(m):
-            i = max(a[pixel[r], _LAST_ON], a[pixel[r], _LAST_OFF])
-            v[r] = np.float64(ts[i]) if i >= st4 else 0.0
-    else:  # channel 11: w1 count mean (occupancy)
-        for r in range(m):
-            v[r] = 1.0 if a[pixel[r], _W1_ANY] else 0.0
+        _scale_and_write(out[channel], pixel, values[channel], m, full, normalize)
 
 
 @kernel
@@ -251,6 +236,12 @@ def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ER
     out = np.zeros((CHANNELS, npix), np.float32)
     ints = np.empty((npix, _INT_COLUMNS), np.int32)
     floats = np.empty((npix, _FLOAT_COLUMNS), np.float64)
-    ts = _normalised_times(events.t)
-    _ergo12_kernel(events.x, events.y, events.p, ts, int(height), int(width), bool(config.normalize), ints, floats, out)
+    capacity = min(npix, window.n)
+    seen = np.zeros(npix, np.uint8)
+    pixel = np.empty(capacity, np.int64)
+    values = np.empty((CHANNELS, capacity), np.float64)
+    ts = np.empty(window.n, np.float32)
+    _normalised_times(events.t, ts)
+    _ergo12_kernel(events.x, events.y, events.p, ts, int(height), int(width), bool(config.normalize),
+                   ints, floats, seen, pixel, values, out)
     return out.reshape(CHANNELS, height, width)

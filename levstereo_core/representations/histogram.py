@@ -25,9 +25,9 @@ class HistogramConfig:
 
 
 @kernel
-def _histogram_kernel(x, y, p, height, width, normalize):
+def _histogram_kernel(x, y, p, height, width, normalize, out):
+    """Counts into ``out`` (2·H·W float32, zeros on entry), then the optional scaling."""
     npix = height * width
-    out = np.zeros(2 * npix, np.float32)
     one = np.float32(1.0)
     for i in range(x.shape[0]):
         # ON (p = 1) -> channel 0, OFF (p = 0) -> channel 1
@@ -35,7 +35,6 @@ def _histogram_kernel(x, y, p, height, width, normalize):
     if normalize:
         _minmax_in_place(out[:npix])
         _minmax_in_place(out[npix:])
-    return out.reshape(2, height, width)
 
 
 @kernel
@@ -76,4 +75,6 @@ def to_histogram(events: Events, height: int, width: int, config: HistogramConfi
     window = check_window(events, height, width)
     if window.n == 0:
         return np.zeros((CHANNELS, height, width), np.float32)
-    return _histogram_kernel(events.x, events.y, events.p, int(height), int(width), bool(config.normalize))
+    out = np.zeros(CHANNELS * int(height) * int(width), np.float32)
+    _histogram_kernel(events.x, events.y, events.p, int(height), int(width), bool(config.normalize), out)
+    return out.reshape(CHANNELS, height, width)

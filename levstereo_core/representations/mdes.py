@@ -34,29 +34,27 @@ class MDESConfig:
 
 
 @kernel
-def _last_event_levels(x, y, p, starts, height, width):
-    """Per pixel ``level · polarity`` of its last event (int8, 0 = no event); level = #windows holding it."""
-    code = np.zeros(height * width, np.int8)
+def _last_event_levels(x, y, p, starts, width, code):
+    """Fill ``code`` (int8 per pixel, zeros on entry) with ``level · polarity`` of the pixel's last event;
+    level = number of windows holding it (0 = no event)."""
     count = starts.shape[0]
     level = 1
     for i in range(x.shape[0]):
         while level < count and starts[level] <= i:
             level += 1
         code[np.int64(y[i]) * width + np.int64(x[i])] = level * (2 * p[i] - 1)
-    return code
 
 
 @kernel
-def _write_channels(code, count, height, width):
-    # Channel by channel over the whole image: sequential, branch-free (vectorised) writes, no zero-fill pass.
-    npix = height * width
-    out = np.empty((count, npix), np.float32)
+def _write_channels(code, out):
+    """``out`` (count, H·W): channel by channel over the whole image, sequential branch-free (vectorised)
+    writes, so no zero-fill pass is needed."""
+    count, npix = out.shape
     for j in range(count):
         row = out[j]
         for k in range(npix):
             c = code[k]
             row[k] = np.float32(np.sign(c)) if abs(c) > j else np.float32(0.0)
-    return out.reshape(count, height, width)
 
 
 def to_mdes(events: Events, height: int, width: int, config: MDESConfig = MDESConfig()) -> np.ndarray:
@@ -66,5 +64,9 @@ def to_mdes(events: Events, height: int, width: int, config: MDESConfig = MDESCo
     if window.n == 0:
         return np.zeros((count, height, width), np.float32)
     starts = halving_suffix_starts(window.n, count)
-    code = _last_event_levels(events.x, events.y, events.p, starts, int(height), int(width))
-    return _write_channels(code, count, int(height), int(width))
+    npix = int(height) * int(width)
+    code = np.zeros(npix, np.int8)
+    _last_event_levels(events.x, events.y, events.p, starts, int(width), code)
+    out = np.empty((count, npix), np.float32)
+    _write_channels(code, out)
+    return out.reshape(count, height, width)

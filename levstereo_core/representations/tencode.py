@@ -29,10 +29,10 @@ class TencodeConfig:
 
 
 @kernel
-def _tencode_kernel(x, y, p, t, height, width, normalize):
-    last = last_event_index(x, y, height, width)
-    npix = height * width
-    out = np.empty((3, npix), np.float32)
+def _tencode_kernel(x, y, p, t, width, normalize, last, out):
+    """``last`` int32 per pixel (zeros on entry), ``out`` (3, H·W) float32 (written in full)."""
+    last_event_index(x, y, width, last)
+    npix = out.shape[1]
     t0 = t[0]
     duration = t[-1] - t0
     scale = np.float32(255.0)
@@ -54,7 +54,6 @@ def _tencode_kernel(x, y, p, t, height, width, normalize):
             out[0, k] = scale * on
             out[1, k] = green
             out[2, k] = scale * (np.float32(1.0) - on)
-    return out.reshape(3, height, width)
 
 
 def to_tencode(events: Events, height: int, width: int, config: TencodeConfig = TencodeConfig()) -> np.ndarray:
@@ -62,4 +61,8 @@ def to_tencode(events: Events, height: int, width: int, config: TencodeConfig = 
     window = check_window(events, height, width)
     if window.n == 0:
         return np.zeros((CHANNELS, height, width), np.float32)
-    return _tencode_kernel(events.x, events.y, events.p, events.t, int(height), int(width), bool(config.normalize))
+    npix = int(height) * int(width)
+    last = np.zeros(npix, np.int32)
+    out = np.empty((CHANNELS, npix), np.float32)
+    _tencode_kernel(events.x, events.y, events.p, events.t, int(width), bool(config.normalize), last, out)
+    return out.reshape(CHANNELS, height, width)

@@ -152,22 +152,17 @@ def _scaled(v, low, span, normalize):
 
 
 @kernel
-def _write_surfaces(x, y, p, t, emit_at, emitted, height, width, tau, never_hit_us, low, span, normalize, use_table):
-    npix = height * width
+def _write_surfaces(x, y, p, t, emit_at, emitted, width, tau, never_hit_us, low, span, normalize, use_table,
+                    slot, hit_pixel, hit_time, table, out):
+    """Scratch: ``slot`` int32 per (polarity, pixel), zeros on entry: 1 + position in the compact hit list
+    ``hit_pixel`` / ``hit_time`` (2, ≤ min(H·W, n)) int64 (pixel, memory in ns); ``table`` (2, ≥ ages) float32:
+    scaled value per whole-µs age. ``out`` (instants, 2, H·W) float32 is written in full."""
     instants = emit_at.shape[0]
+    npix = out.shape[2]
     t0 = t[0]
-    out = np.empty((instants, 2, npix), np.float32)
-    # Compact list of hit pixels per polarity and their memory (ns); slot[q·npix + k] = 1 + list position.
-    slot = np.zeros(2 * npix, np.int32)
-    hit_pixel = np.empty((2, min(npix, t.shape[0])), np.int64)
-    hit_time = np.empty((2, min(npix, t.shape[0])), np.int64)
     hits = np.zeros(2, np.int64)
-    # Scaled value per whole-µs age (microsecond data): exp once per distinct age.
-    table_len = 1
-    if use_table:
-        table_len = (t[emit_at[emitted - 1]] - t0) // 1000 + 1
-    table = np.empty((2, table_len), np.float32)
-    if use_table:
+    table_len = table.shape[1]
+    if use_table:  # exp once per distinct age (microsecond data)
         for q in range(2):
             for age in range(table_len):
                 # = _surface_value for a hit pixel: (M_us − t_us) is exactly −age for whole-µs times
@@ -203,7 +198,6 @@ def _write_surfaces(x, y, p, t, emit_at, emitted, height, width, tau, never_hit_
                 else:
                     v = _scaled(_surface_value(m, t0, now_us, tau, never_hit_us), low[q], span[q], normalize)
                 plane[hit_pixel[q, h]] = v
-    return out.reshape(2 * instants, height, width)
 
 
 def to_time_surface(events: Events, height: int, width: int, config: TimeSurfaceConfig = TimeSurfaceConfig()) -> np.ndarray:
@@ -234,6 +228,14 @@ def to_time_surface(events: Events, height: int, width: int, config: TimeSurface
     use_table = bool(
         is_us_aligned(t, window.t0) and last_age_us + 1 <= min(LUT_CAP, 6 * window.n)
     )
-    return _write_surfaces(
-        x, y, p, t, emit_at, emitted, int(height), int(width), tau, never_hit_us, low, span, bool(config.normalize), use_table
+    hit_capacity = min(npix, window.n)
+    slot = np.zeros(2 * npix, np.int32)
+    hit_pixel = np.empty((2, hit_capacity), np.int64)
+    hit_time = np.empty((2, hit_capacity), np.int64)
+    table = np.empty((2, last_age_us + 1 if use_table else 1), np.float32)
+    out = np.empty((instants, 2, npix), np.float32)
+    _write_surfaces(
+        x, y, p, t, emit_at, emitted, int(width), tau, never_hit_us, low, span, bool(config.normalize), use_table,
+        slot, hit_pixel, hit_time, table, out,
     )
+    return out.reshape(2 * instants, height, width)

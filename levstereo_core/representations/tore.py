@@ -63,10 +63,10 @@ def _age_us(sample_time, t):
 
 
 @kernel
-def _tore_kernel(x, y, p, t, height, width, depth, normalize, log_min):
-    npix = height * width
-    filled = np.zeros(2 * npix, np.uint8)  # queue length per (polarity group, pixel)
-    out = np.empty((2 * depth, npix), np.float32)
+def _tore_kernel(x, y, p, t, width, depth, normalize, log_min, filled, out):
+    """``filled`` uint8 per (group, pixel), zeros on entry: queue lengths; ``out`` (2·depth, H·W) float32
+    (written in full)."""
+    npix = out.shape[1]
     sample_time = t[t.shape[0] - 1]
     empty = _log_age(np.float32(np.inf), log_min)
     inf = np.float32(np.inf)
@@ -115,7 +115,6 @@ def _tore_kernel(x, y, p, t, height, width, depth, normalize, log_min):
                     row[k] = (row[k] - lo) / span if lengths[k] > s else fill
             else:
                 row[:] = 1.0
-    return out.reshape(2 * depth, height, width)
 
 
 def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreConfig()) -> np.ndarray:
@@ -128,6 +127,8 @@ def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreCo
             return np.ones((2 * depth, height, width), np.float32)
         # Official make_empty_stack: float64 log(5e8 + 1) − log(151), stored as float32.
         return np.full((2 * depth, height, width), math.log(MAX_TIME_US + 1.0) - math.log(MIN_TIME_US + 1.0), np.float32)
-    return _tore_kernel(
-        events.x, events.y, events.p, events.t, int(height), int(width), depth, bool(config.normalize), log_min
-    )
+    npix = int(height) * int(width)
+    filled = np.zeros(2 * npix, np.uint8)
+    out = np.empty((2 * depth, npix), np.float32)
+    _tore_kernel(events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize), log_min, filled, out)
+    return out.reshape(2 * depth, height, width)

@@ -42,24 +42,24 @@ class VoxelGridConfig:
 
 
 @kernel
-def _bin_positions(t, last_bin):
-    """float32 ``τ`` per event as the official code computes it (a separate loop so the divisions vectorise)."""
+def _bin_positions(t, last_bin, tau):
+    """float32 ``τ`` per event into ``tau`` as the official code computes it (a separate loop so the divisions
+    vectorise)."""
     n = t.shape[0]
     t0 = t[0]
     duration_us = np.float32(relative_us(t[n - 1], t0))
-    tau = np.zeros(n, np.float32)
     if duration_us == 0:
-        return tau
+        tau[:] = 0.0
+        return
     for i in range(n):
         tau[i] = (np.float32(relative_us(t[i], t0)) / duration_us) * last_bin
-    return tau
 
 
 @kernel
-def _voxel_grid_kernel(x, y, p, t, height, width, bins, normalize):
+def _voxel_grid_kernel(x, y, p, t, height, width, bins, normalize, tau, out):
+    """``tau`` float32 per event (scratch), ``out`` bins·H·W float32 (zeros on entry)."""
     npix = height * width
-    out = np.zeros(bins * npix, np.float32)
-    tau = _bin_positions(t, np.float32(bins - 1))
+    _bin_positions(t, np.float32(bins - 1), tau)
     # Pass 1: p·(1 − f) into bin ⌊τ⌋, in event order.
     for i in range(x.shape[0]):
         b = np.int64(tau[i])
@@ -73,11 +73,10 @@ def _voxel_grid_kernel(x, y, p, t, height, width, bins, normalize):
             frac = np.float64(tau[i]) - np.float64(b)
             k = (b + 1) * npix + np.int64(y[i]) * width + np.int64(x[i])
             out[k] = np.float32(np.float64(out[k]) + np.float64(2 * p[i] - 1) * frac)
-    grid = out.reshape(bins, npix)
     if normalize:
+        grid = out.reshape(bins, npix)
         for b in range(bins):
             _to_unit_range_then_signed(grid[b])
-    return grid.reshape(bins, height, width)
 
 
 @kernel
@@ -100,6 +99,9 @@ def to_voxel_grid(events: Events, height: int, width: int, config: VoxelGridConf
     bins = int(config.bins)
     if window.n == 0:
         return np.zeros((bins, height, width), np.float32)
-    return _voxel_grid_kernel(
-        events.x, events.y, events.p, events.t, int(height), int(width), bins, bool(config.normalize)
+    out = np.zeros(bins * int(height) * int(width), np.float32)
+    tau = np.empty(window.n, np.float32)
+    _voxel_grid_kernel(
+        events.x, events.y, events.p, events.t, int(height), int(width), bins, bool(config.normalize), tau, out
     )
+    return out.reshape(bins, height, width)
