@@ -34,16 +34,18 @@ EMPTY = scale(math.inf)
 
 
 def reference_tore(ev, height, width, depth=6, normalize=True):
-    """``events2ToreFeature`` + ``ToreEventStacking.stack_data``: chronological queues with np.roll."""
+    """``events2ToreFeature`` + ``ToreEventStacking.stack_data``: chronological queues with np.roll.
+
+    Ages are ``(T_s − t) / 1000`` µs from the nanosecond difference (whole µs for microsecond data, where
+    this is the official integer age)."""
     p = 2 * ev.p.astype(np.int8) - 1
-    t = (ev.t - ev.t[0]) // 1000
-    sample_time = t[-1]
+    sample_time = ev.t[-1]
     queues = {+1: np.full((height, width, depth), np.inf), -1: np.full((height, width, depth), np.inf)}
-    for xi, yi, pi, ti in zip(ev.x, ev.y, p, t):
+    for xi, yi, pi, ti in zip(ev.x, ev.y, p, ev.t):
         if ti <= sample_time:
             q = queues[1 if pi > 0 else -1]
             q[yi, xi] = np.roll(q[yi, xi], 1)
-            q[yi, xi, 0] = sample_time - ti
+            q[yi, xi, 0] = (sample_time - ti) / 1000.0
     tore = np.concatenate([queues[1], queues[-1]], axis=2).astype(np.float32)
     tore[np.isnan(tore)] = 5e8
     tore[tore > 5e8] = 5e8
@@ -120,3 +122,14 @@ def test_every_queue_full_uses_the_data_maximum(rng):
 def test_depth_parameter(rng):
     ev = random_window(rng, 300, 3, 3, 10_000)
     assert np.array_equal(reps.build("tore", ev, 3, 3, depth=2), reference_tore(ev, 3, 3, depth=2))
+
+
+def test_age_table_and_sub_microsecond_times(rng):
+    # Many events in a short window: the whole-µs age table is used; events off the µs grid take the
+    # direct path, and both must agree with the reference.
+    ev = random_window(rng, 4000, 5, 6, 3000)
+    t = ev.t.copy()
+    t[rng.random(len(t)) < 0.2] += 1  # some sub-µs offsets (order is kept: distinct µs steps are >= 1000 ns)
+    ev = Events(x=ev.x, y=ev.y, t=np.sort(t), p=ev.p)
+    for normalize in (True, False):
+        assert np.array_equal(reps.build("tore", ev, 5, 6, normalize=normalize), reference_tore(ev, 5, 6, 6, normalize))

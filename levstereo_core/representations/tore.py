@@ -36,6 +36,8 @@ MIN_TIME_US = 150.0
 """Ages below this (µs) map to 0."""
 MAX_TIME_US = 500e6
 """Ages are capped here (µs, = 500 s, the eventvppstereo / ERS value; Baldwin's MATLAB uses 5 s)."""
+TABLE_CAP = 1 << 20
+"""Largest per-call table of log ages (entries); longer windows take the log per queued event."""
 
 
 @dataclass(frozen=True)
@@ -63,10 +65,14 @@ def _age_us(sample_time, t):
 
 
 @kernel
-def _tore_kernel(x, y, p, t, width, depth, normalize, log_min, filled, out):
-    """``filled`` uint8 per (group, pixel), zeros on entry: queue lengths; ``out`` (2·depth, H·W) float32
-    (written in full)."""
+def _tore_kernel(x, y, p, t, width, depth, normalize, log_min, filled, table, out):
+    """``filled`` uint8 per (group, pixel), zeros on entry: queue lengths; ``table`` float32 scratch: value of
+    each whole-µs age below its length (ages in µs are integers for microsecond data, so the log is taken
+    once per distinct age instead of once per queued event); ``out`` (2·depth, H·W) float32 (written in full)."""
     npix = out.shape[1]
+    table_len = table.shape[0]
+    for a in range(table_len):
+        table[a] = _log_age(np.float32(a), log_min)  # = the direct value for an age of exactly a µs
     sample_time = t[t.shape[0] - 1]
     empty = _log_age(np.float32(np.inf), log_min)
     inf = np.float32(np.inf)
@@ -80,7 +86,12 @@ def _tore_kernel(x, y, p, t, width, depth, normalize, log_min, filled, out):
         k = np.int64(y[i]) * width + np.int64(x[i])
         slot = filled[g * npix + k]
         if slot < depth:
-            v = _log_age(_age_us(sample_time, t[i]), log_min)
+            dt = sample_time - t[i]
+            age = dt // 1000
+            if age * 1000 == dt and age < table_len:
+                v = table[age]
+            else:
+                v = _log_age(_age_us(sample_time, t[i]), log_min)
             out[g * depth + slot, k] = v
             filled[g * npix + k] = slot + 1
             # Branch-free range tracking per group.
@@ -107,14 +118,22 @@ def _tore_kernel(x, y, p, t, width, depth, normalize, log_min, filled, out):
         lengths = filled[g * npix:(g + 1) * npix]
         for s in range(depth):
             row = out[g * depth + s]
-            if not normalize:
-                for k in range(npix):
-                    row[k] = row[k] if lengths[k] > s else fill
-            elif span > 0:
-                for k in range(npix):
-                    row[k] = (row[k] - lo) / span if lengths[k] > s else fill
-            else:
+            if normalize and not span > 0:
                 row[:] = 1.0
+            else:
+                _finish_slot(row, lengths, s, lo, span if normalize else np.float32(1.0), fill, normalize)
+
+
+@kernel
+def _finish_slot(row, lengths, slot, low, span, fill, normalize):
+    """Queue slot ``slot`` of one group over the image: scaled value where the queue reaches it, else the
+    empty value (a small separate kernel so the loop vectorises)."""
+    if normalize:
+        for k in range(row.shape[0]):
+            row[k] = (row[k] - low) / span if lengths[k] > slot else fill
+    else:
+        for k in range(row.shape[0]):
+            row[k] = row[k] if lengths[k] > slot else fill
 
 
 def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreConfig()) -> np.ndarray:
@@ -129,6 +148,11 @@ def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreCo
         return np.full((2 * depth, height, width), math.log(MAX_TIME_US + 1.0) - math.log(MIN_TIME_US + 1.0), np.float32)
     npix = int(height) * int(width)
     filled = np.zeros(2 * npix, np.uint8)
+    # Age table only where it saves work: fewer whole-µs ages than events that could be queued.
+    oldest_us = window.duration_ns // 1000
+    table = np.empty(oldest_us + 1 if oldest_us + 1 <= min(window.n, TABLE_CAP) else 0, np.float32)
     out = np.empty((2 * depth, npix), np.float32)
-    _tore_kernel(events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize), log_min, filled, out)
+    _tore_kernel(
+        events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize), log_min, filled, table, out
+    )
     return out.reshape(2 * depth, height, width)
