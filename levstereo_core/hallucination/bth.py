@@ -36,7 +36,7 @@ Where we differ from the official code (intentionally, the paper's intent):
 
 Speed by design: hints are extracted once, occlusion is tested on the hint list, all fictitious events of all
 slots are generated in one numba pass directly into slot order (a counting sort: slot times are increasing),
-and each stream gets ONE O(N + M) merge made of B + 1 contiguous copies (binary search per slot) with the
+and each stream gets ONE O(N + M) merge made of 2B + 1 contiguous block copies (binary search per slot), the
 sortedness check fused into the timestamp copy. The two merges are independent and memory-bound, so for large
 streams the right one runs on a second core (the kernels release the GIL), and the output buffers are recycled
 (``_pool``) so the merge does not pay a page fault per 4 KiB of output. There is no fused "stack from merged
@@ -274,40 +274,31 @@ def _write_events(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height
 
 
 @kernel
-def _copy_t_counting(real_t, lo, hi, out_t, dst, first):
-    """out_t[dst:dst + hi − lo] = real_t[lo:hi]; returns how many real_t[i] < real_t[i − 1] for i in (first, hi).
-
-    Fused so the sortedness check costs no extra pass over the stream (branch-free, vectorisable).
-    """
+def _copy_counting(real_t, lo, hi, start, out_t, dst):
+    """out_t[dst:dst + hi − lo] = real_t[lo:hi]; returns how many real_t[i] < real_t[i − 1] for start < i < hi."""
     decreases = 0
-    if hi > lo and lo == first:
+    if lo < hi and lo == start:
         out_t[dst] = real_t[lo]
         dst += 1
         lo += 1
     for i in range(lo, hi):
         out_t[dst + i - lo] = real_t[i]
-        decreases += real_t[i] < real_t[i - 1]
+        decreases += real_t[i] < real_t[i - 1]  # branch-free: the loop vectorises
     return decreases
 
 
 @kernel
-def _merge(real_x, real_y, real_t, real_p, start, fake_x, fake_y, fake_t, fake_p, slot_t, slot_off,
-           out_x, out_y, out_t, out_p):
-    """Merge the sorted fictitious events (slot blocks) into ``real[start:]``; each block after real t <= τ.
+def _merge_times(real_t, start, fake_t, slot_t, slot_off, out_t, cuts):
+    """The timestamp part of the merge of ``real_t[start:]`` with the slot blocks, fused with its sortedness check.
 
-    One pass: B + 1 contiguous copies of the real stream interleaved with the B blocks. Returns the number of
-    time decreases found in ``real[start:]`` (0 = sorted; the binary searches assume it).
+    ``cuts[s]`` receives the first index of ``real_t`` with ``t > τ_s`` (binary search; meaningful only for
+    sorted input). Returns the number of time decreases in ``real_t[start:]`` (0 = sorted).
     """
     n_real = real_t.shape[0]
+    decreases = 0
     src = start
     dst = 0
-    decreases = 0
     for s in range(slot_t.shape[0]):
-        a = slot_off[s]
-        b = slot_off[s + 1]
-        if b == a:
-            continue
-        # first real index with t > τ (binary search in real[src:])
         lo = src
         hi = n_real
         tau = slot_t[s]
@@ -317,24 +308,15 @@ def _merge(real_x, real_y, real_t, real_p, start, fake_x, fake_y, fake_t, fake_p
                 lo = mid + 1
             else:
                 hi = mid
-        m = lo - src
-        out_x[dst:dst + m] = real_x[src:lo]
-        out_y[dst:dst + m] = real_y[src:lo]
-        out_p[dst:dst + m] = real_p[src:lo]
-        decreases += _copy_t_counting(real_t, src, lo, out_t, dst, start)
-        dst += m
+        cuts[s] = lo
+        decreases += _copy_counting(real_t, src, lo, start, out_t, dst)
+        dst += lo - src
         src = lo
-        nb = b - a
-        out_x[dst:dst + nb] = fake_x[a:b]
-        out_y[dst:dst + nb] = fake_y[a:b]
-        out_t[dst:dst + nb] = fake_t[a:b]
-        out_p[dst:dst + nb] = fake_p[a:b]
-        dst += nb
-    m = n_real - src
-    out_x[dst:dst + m] = real_x[src:]
-    out_y[dst:dst + m] = real_y[src:]
-    out_p[dst:dst + m] = real_p[src:]
-    decreases += _copy_t_counting(real_t, src, n_real, out_t, dst, start)
+        a = slot_off[s]
+        b = slot_off[s + 1]
+        out_t[dst:dst + b - a] = fake_t[a:b]
+        dst += b - a
+    decreases += _copy_counting(real_t, src, n_real, start, out_t, dst)
     return decreases
 
 
@@ -356,20 +338,40 @@ _MERGE_THREAD = (concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_nam
 
 
 def _merge_stream(real: Events, fake, slot_t, slot_off, drop: int, side: str) -> Events:
+    """Merge the slot-sorted fictitious events into ``real[drop:]``: each slot's block goes after every real event
+    with ``t <= τ`` (the official code inserts one position too early, spec §8.4).
+
+    One O(N + M) pass of 2B + 1 contiguous block copies per field: the timestamps in a numba kernel that also
+    checks the sortedness on the way (no extra pass over the stream), x/y/p as numpy slice copies (memcpy).
+    """
     fx, fy, ft, fp = fake
     start = min(int(drop), len(real))
     n_out = len(real) - start + ft.shape[0]
-    out_x = OUTPUT_POOL.array(n_out, np.uint16)
-    out_y = OUTPUT_POOL.array(n_out, np.uint16)
     out_t = OUTPUT_POOL.array(n_out, np.int64)
-    out_p = OUTPUT_POOL.array(n_out, np.int8)
-    bad = _merge(real.x, real.y, real.t, real.p, start, fx, fy, ft, fp, slot_t, slot_off,
-                 out_x, out_y, out_t, out_p)
-    if bad:
-        first = int(np.flatnonzero(real.t[1:] < real.t[:-1])[0]) + 1
-        raise BTHError(f"the {side} event stream is not time-sorted: time decreases at {bad} places (first at "
-                       f"index {first}: {int(real.t[first - 1])} ns -> {int(real.t[first])} ns); BTH needs sorted input")
-    return Events(x=out_x, y=out_y, t=out_t, p=out_p)
+    cuts = np.empty(slot_t.shape[0], dtype=np.int64)
+    if _merge_times(real.t, start, ft, slot_t, slot_off, out_t, cuts):
+        first = start + 1 + int(np.flatnonzero(real.t[start + 1:] < real.t[start:-1])[0])
+        raise BTHError(f"the {side} event stream is not time-sorted (time decreases at index {first}: "
+                       f"{int(real.t[first - 1])} ns -> {int(real.t[first])} ns); BTH needs sorted input")
+    outs = (OUTPUT_POOL.array(n_out, np.uint16), OUTPUT_POOL.array(n_out, np.uint16), OUTPUT_POOL.array(n_out, np.int8))
+    reals = (real.x, real.y, real.p)
+    fakes = (fx, fy, fp)
+    src = start
+    dst = 0
+    for s in range(slot_t.shape[0]):
+        a, b = int(slot_off[s]), int(slot_off[s + 1])
+        cut = int(cuts[s])
+        m = cut - src
+        for out, arr in zip(outs, reals):
+            out[dst:dst + m] = arr[src:cut]
+        dst += m
+        src = cut
+        for out, arr in zip(outs, fakes):
+            out[dst:dst + b - a] = arr[a:b]
+        dst += b - a
+    for out, arr in zip(outs, reals):
+        out[dst:] = arr[src:]
+    return Events(x=outs[0], y=outs[1], t=out_t, p=outs[2])
 
 
 def bth(left: Events, right: Events, hints, *, t_z: int | None = None, config: BTHConfig | None = None,
