@@ -93,6 +93,8 @@ class BTHConfig:
     official_shift_ns: int = param(1000, "the official -1 us shift, in ns")
     count_mode: str = param("add", "add = fictitious events on top of the N real ones (official); keep_total = "
                             "drop as many of the oldest real events per stream", choices=("add", "keep_total"))
+    parallel_merge: bool = param(True, "merge the right stream on a second thread for large streams (same "
+                                 "result; helps when a core is free, not on an oversubscribed machine)")
 
     def __post_init__(self) -> None:
         if self.num_slots < 1:
@@ -452,7 +454,7 @@ def bth(left: Events, right: Events, hints, *, t_z: int | None = None, config: B
 
     keep_total = config.count_mode == "keep_total"
     drop_l, drop_r = (m_l, m_r) if keep_total else (0, 0)
-    if _MERGE_THREAD is not None and len(left) + len(right) >= _PARALLEL_MIN_EVENTS:
+    if config.parallel_merge and _MERGE_THREAD is not None and len(left) + len(right) >= _PARALLEL_MIN_EVENTS:
         # the merges are memory-bound and independent: the right one runs on a second core (nogil kernel)
         future = _MERGE_THREAD.submit(_merge_stream, right, fake_r, times, off_r, drop_r, "right")
         out_left = _merge_stream(left, fake_l, times, off_l, drop_l, "left")
