@@ -14,6 +14,8 @@ int64 nanoseconds):
 """
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -146,9 +148,55 @@ def relative_us(t, t0):
     return np.float64(t - t0) / 1000.0
 
 
-# Buffers larger than a few hundred kB are allocated with numpy by the Python wrappers and passed to the
-# kernels: numpy reuses freed memory (and huge pages), while allocations inside numba kernels take fresh
-# pages each call, and first-touch page faults then cost more than the work itself.
+# Buffers larger than a few hundred kB are allocated by the Python wrappers and passed to the kernels:
+# allocations inside numba kernels take fresh pages on every call, and first-touch page faults then cost
+# more than the work itself. Scratch buffers are kept per thread between calls (``scratch``).
+
+_LOCAL = threading.local()
+
+
+def _held(name: str, size: int, dtype) -> tuple[np.ndarray, bool]:
+    """The per-thread flat buffer for ``name`` with room for ``size`` items, and whether it is new."""
+    buffers = _LOCAL.__dict__.setdefault("buffers", {})
+    held = buffers.get(name)
+    if held is None or held.dtype != np.dtype(dtype) or held.size < size:
+        held = np.empty(max(size, 1), dtype)
+        buffers[name] = held
+        return held, True
+    return held, False
+
+
+def _shape(shape) -> tuple[tuple[int, ...], int]:
+    shape = tuple(int(s) for s in np.atleast_1d(shape))
+    return shape, int(np.prod(shape))
+
+
+def scratch(name: str, shape, dtype) -> np.ndarray:
+    """A reusable per-thread scratch array of ``shape`` / ``dtype`` (contents undefined).
+
+    Kept between calls so that repeated stacking of same-size windows allocates and page-faults nothing;
+    one buffer per name and thread (a bigger request replaces it), so concurrent callers never share one.
+    """
+    shape, size = _shape(shape)
+    held, _ = _held(name, size, dtype)
+    return held[:size].reshape(shape)
+
+
+@contextmanager
+def zeroed_scratch(name: str, shape, dtype):
+    """Like :func:`scratch`, but all zeros on entry; the code using it must leave it all zeros again.
+
+    (Kernels reset only the entries they touched, which is much cheaper than clearing the whole buffer.)
+    If the block raises, the whole buffer is cleared on its next use.
+    """
+    shape, size = _shape(shape)
+    held, new = _held(name, size, dtype)
+    clean = _LOCAL.__dict__.setdefault("clean", {})
+    if new or not clean.get(name, False):
+        held.fill(0)
+    clean[name] = False
+    yield held[:size].reshape(shape)
+    clean[name] = True
 
 
 @kernel

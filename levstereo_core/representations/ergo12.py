@@ -34,7 +34,13 @@ import numpy as np
 from levstereo_core.config import param
 from levstereo_core.events import Events
 from levstereo_core.jit import kernel
-from levstereo_core.representations._common import check_window, halving_suffix_starts, relative_us
+from levstereo_core.representations._common import (
+    check_window,
+    halving_suffix_starts,
+    relative_us,
+    scratch,
+    zeroed_scratch,
+)
 
 CHANNELS = 12
 
@@ -87,143 +93,219 @@ def _normalised_times(t, ts):
         ts[i] = np.float32(relative_us(t[i], t0)) / duration
 
 
-# Columns of the per-pixel integer record (int32; indices are −1 when there is no such event).
+# Per-pixel record: one 64-byte row of 8 float64 (= 16 int32 through an int32 view), so that every update of
+# an event touches one cache line. int32 columns (indices are −1 when there is no such event):
 _LAST_OFF, _LAST_ON = 0, 1  # w0: index of the last OFF / ON event
 _N_OFF, _N_ON = 2, 3  # w0: OFF / ON counts
-_W1_LAST_OFF, _W1_ANY = 4, 5  # w1: index of the last OFF event, 1 if any event
-_W2_ANY_OFF, _W2_N_ON = 6, 7  # w2: 1 if any OFF event, ON count
-_W3_N_OFF = 8  # w3: OFF count
-_W6_N_OFF, _W6_N_ON = 9, 10  # w6: OFF / ON counts
-_INT_COLUMNS = 11
-# Columns of the per-pixel float64 record: sums in event order.
-_W2_SUM_ON, _W3_SUM_OFF, _W3_SQ_OFF = 0, 1, 2
-_FLOAT_COLUMNS = 3
+_W1_LAST_OFF = 4  # w1: index of the last OFF event
+_FLAGS = 5  # bit 0: an event in w1; bit 1: an OFF event in w2
+_W2_N_ON, _W3_N_OFF = 6, 7  # w2 ON count, w3 OFF count
+_W6_N_OFF, _W6_N_ON = 8, 9  # w6 OFF / ON counts
+# float64 columns (int32 columns 10..15): sums in event order
+_W2_SUM_ON, _W3_SUM_OFF, _W3_SQ_OFF = 5, 6, 7
+RECORD_FLOATS = 8
+
+_EXACT_IN_FLOAT32 = (2, 3, 4, 5, 7, 8, 9, 10, 11)
+"""Channels whose raw values are float32 numbers (flags, counts below 2^24, float32 times): written raw
+while sweeping, then scaled in place over the whole plane."""
 
 
 @kernel
-def _ergo12_kernel(x, y, p, ts, height, width, normalize, ints, floats, seen, pixel, values, out):
-    """All twelve channels into ``out`` (12, H·W) float32, all zeros on entry.
+def _accumulate(x, y, p, ts, width, record, seen, pixel):
+    """Forward pass: per-pixel record of every hit pixel; returns the hit pixels in raster order.
 
-    One forward pass fills, per pixel, the counts / last indices / ordered sums that the twelve triplets
-    need (``ints`` (H·W, 11) int32 and ``floats`` (H·W, 3) float64, uninitialised on entry: a row is
-    cleared when its pixel is first hit). Pixel-indexed rows keep events on nearby pixels in nearby memory.
-    Scratch: ``seen`` uint8 per pixel (zeros on entry), ``pixel`` int64 and ``values`` (12, ·) float64 with
-    room for min(H·W, n) hit pixels.
+    ``record`` (H·W, 8) float64 is uninitialised on entry (a row is cleared when its pixel is first hit);
+    ``seen`` uint8 per pixel is all zeros on entry and on return; ``pixel`` receives the hit pixels.
     """
     n = x.shape[0]
-    npix = height * width
+    npix = seen.shape[0]
     third = n // 3
     half = n // 2
-    st4 = half  # suffix windows w4, w5, w6 (halving rule)
-    st5 = st4 + half // 2
-    st6 = st5 + (half // 2) // 2
-    m = 0
+    st6 = half + half // 2 + (half // 2) // 2  # start of w6 (halving rule)
+    rec = record.view(np.int32)
     for i in range(n):
         k = np.int64(y[i]) * width + np.int64(x[i])
         if seen[k] == 0:
             seen[k] = 1
-            pixel[m] = k
-            m += 1
-            for col in range(_INT_COLUMNS):
-                ints[k, col] = 0
-            ints[k, _LAST_OFF] = -1
-            ints[k, _LAST_ON] = -1
-            ints[k, _W1_LAST_OFF] = -1
-            for col in range(_FLOAT_COLUMNS):
-                floats[k, col] = 0.0
+            for c in range(RECORD_FLOATS):
+                record[k, c] = 0.0
+            rec[k, _LAST_OFF] = -1
+            rec[k, _LAST_ON] = -1
+            rec[k, _W1_LAST_OFF] = -1
         q = np.int64(p[i])  # 0 OFF, 1 ON
-        ints[k, _LAST_OFF + q] = i
-        ints[k, _N_OFF + q] += 1
+        rec[k, _LAST_OFF + q] = i
+        rec[k, _N_OFF + q] += 1
         if i < third:
-            ints[k, _W1_ANY] = 1
+            rec[k, _FLAGS] |= 1
             if q == 0:
-                ints[k, _W1_LAST_OFF] = i
+                rec[k, _W1_LAST_OFF] = i
         elif i < 2 * third:
             if q == 0:
-                ints[k, _W2_ANY_OFF] = 1
+                rec[k, _FLAGS] |= 2
             else:
-                ints[k, _W2_N_ON] += 1
-                floats[k, _W2_SUM_ON] += np.float64(ts[i])
+                rec[k, _W2_N_ON] += 1
+                record[k, _W2_SUM_ON] += np.float64(ts[i])
         elif i < 3 * third:
             if q == 0:
                 v = np.float64(ts[i])
-                ints[k, _W3_N_OFF] += 1
-                floats[k, _W3_SUM_OFF] += v
-                floats[k, _W3_SQ_OFF] += v * v
+                rec[k, _W3_N_OFF] += 1
+                record[k, _W3_SUM_OFF] += v
+                record[k, _W3_SQ_OFF] += v * v
         if i >= st6:
-            ints[k, _W6_N_OFF + q] += 1
-
-    # Visit the hit pixels in raster order, so the record reads and the channel writes below stream
-    # through memory instead of jumping in first-hit order.
+            rec[k, _W6_N_OFF + q] += 1
+    # Hit pixels in raster order, so the sweeps below stream through the records and the planes.
     m = 0
     for k in range(npix):
         if seen[k]:
+            seen[k] = 0
             pixel[m] = k
             m += 1
-    # One sweep over the records computes all twelve values (float64, as the official code); the records
-    # are streamed once, not once per channel.
-    for r in range(m):
-        k = pixel[r]
-        # ch0 (w0, polarity, variance): mean(p²) − mean(p)² with mean(p²) = c / c
-        cnt = np.float64(ints[k, _N_ON] + ints[k, _N_OFF])
-        mean = np.float64(ints[k, _N_ON] - ints[k, _N_OFF]) / cnt
-        values[0, r] = cnt / cnt - mean * mean
-        # ch1 (w3, timestamp_neg, variance)
-        cnt = np.float64(ints[k, _W3_N_OFF])
-        mean = floats[k, _W3_SUM_OFF] / cnt if cnt > 0 else 0.0
-        values[1, r] = floats[k, _W3_SQ_OFF] / cnt - mean * mean if cnt > 0 else 0.0
-        # ch2 (w2, count_neg, mean): occupancy
-        values[2, r] = 1.0 if ints[k, _W2_ANY_OFF] else 0.0
-        # ch3 (w6, polarity, sum) and ch5 (w6, count, sum)
-        values[3, r] = np.float64(ints[k, _W6_N_ON] - ints[k, _W6_N_OFF])
-        values[5, r] = np.float64(ints[k, _W6_N_ON] + ints[k, _W6_N_OFF])
-        # ch4 / ch7 (w5, count_pos / count_neg, mean): the pixel's last ON / OFF event lies in the suffix
-        values[4, r] = 1.0 if ints[k, _LAST_ON] >= st5 else 0.0
-        values[7, r] = 1.0 if ints[k, _LAST_OFF] >= st5 else 0.0
-        # ch6 (w2, timestamp_pos, mean)
-        cnt = np.float64(ints[k, _W2_N_ON])
-        values[6, r] = floats[k, _W2_SUM_ON] / cnt if cnt > 0 else 0.0
-        # ch8 (w1, timestamp_neg, max): times are non-decreasing, so the max is the last OFF event's time
-        e = ints[k, _W1_LAST_OFF]
-        values[8, r] = np.float64(ts[e]) if e >= 0 else 0.0
-        # ch9 (w0, timestamp_pos, max)
-        e = ints[k, _LAST_ON]
-        values[9, r] = np.float64(ts[e]) if e >= 0 else 0.0
-        # ch10 (w4, timestamp, max)
-        e = max(ints[k, _LAST_ON], ints[k, _LAST_OFF])
-        values[10, r] = np.float64(ts[e]) if e >= st4 else 0.0
-        # ch11 (w1, count, mean): occupancy
-        values[11, r] = 1.0 if ints[k, _W1_ANY] else 0.0
-    full = m == npix
-    for channel in range(CHANNELS):
-        _scale_and_write(out[channel], pixel, values[channel], m, full, normalize)
+    return m
 
 
 @kernel
-def _scale_and_write(plane, pixel, v, rows, full, normalize):
-    """Write compact values into a channel that is all zeros on entry; min–max over the whole image (pixels
-    without events hold 0) when ``normalize``, ``v − min`` for a zero range (the guarded official rule)."""
-    if not normalize:
-        for r in range(rows):
-            plane[pixel[r]] = np.float32(v[r])
-        return
-    low = 0.0 if not full else np.inf
-    top = 0.0 if not full else -np.inf
-    for r in range(rows):
-        low = min(low, v[r])
-        top = max(top, v[r])
-    span = top - low
-    if span > 0:
-        zero = (0.0 - low) / span
-        if zero != 0.0:
-            plane[:] = np.float32(zero)
-        for r in range(rows):
-            plane[pixel[r]] = np.float32((v[r] - low) / span)
+def _float64_values(rec, record, k):
+    """(ch0, ch1, ch6) at hit pixel ``k``: the channels whose values need float64 (official formulas)."""
+    # ch0, w0 polarity variance: mean(p²) − mean(p)², with mean(p²) = c / c
+    c = np.float64(rec[k, _N_ON] + rec[k, _N_OFF])
+    mean = np.float64(rec[k, _N_ON] - rec[k, _N_OFF]) / c
+    v0 = c / c - mean * mean
+    # ch1, w3 timestamp_neg variance
+    c = np.float64(rec[k, _W3_N_OFF])
+    v1 = 0.0
+    if c > 0:
+        mean = record[k, _W3_SUM_OFF] / c
+        v1 = record[k, _W3_SQ_OFF] / c - mean * mean
+    # ch6, w2 timestamp_pos mean
+    c = np.float64(rec[k, _W2_N_ON])
+    v6 = record[k, _W2_SUM_ON] / c if c > 0 else 0.0
+    return v0, v1, v6
+
+
+@kernel
+def _write_channels(record, pixel, m, ts, n, normalize, out):
+    """Values, official per-channel scaling and the writes into ``out`` (12, H·W) float32, zeros on entry.
+
+    Nine channels have float32 values (flags, counts, float32 times): the first sweep writes them raw and a
+    vectorised pass scales each plane in place. ch0, ch1 and ch6 need float64 values, recomputed by a second
+    sweep once their range is known.
+    """
+    npix = out.shape[1]
+    half = n // 2
+    st4 = half  # suffix windows w4, w5 (halving rule)
+    st5 = half + half // 2
+    rec = record.view(np.int32)
+    inf = np.inf
+    lo0, hi0, lo1, hi1, lo6, hi6, lo3, hi3 = inf, -inf, inf, -inf, inf, -inf, inf, -inf
+    hi5, hi8, hi9, hi10 = -inf, -inf, -inf, -inf
+    flags_hi = np.int32(0)  # OR of the four occupancy flags (bits: ch2, ch4, ch7, ch11)
+    for r in range(m):
+        k = pixel[r]
+        v0, v1, v6 = _float64_values(rec, record, k)
+        f2 = np.int32((rec[k, _FLAGS] >> 1) & 1)  # w2 count_neg mean
+        f4 = np.int32(rec[k, _LAST_ON] >= st5)  # w5 count_pos mean
+        f7 = np.int32(rec[k, _LAST_OFF] >= st5)  # w5 count_neg mean
+        f11 = np.int32(rec[k, _FLAGS] & 1)  # w1 count mean
+        v3 = np.float32(rec[k, _W6_N_ON] - rec[k, _W6_N_OFF])  # w6 polarity sum
+        v5 = np.float32(rec[k, _W6_N_ON] + rec[k, _W6_N_OFF])  # w6 count sum
+        e = rec[k, _W1_LAST_OFF]  # w1 timestamp_neg max: times are non-decreasing, so the last OFF event
+        v8 = ts[e] if e >= 0 else np.float32(0.0)
+        e = rec[k, _LAST_ON]  # w0 timestamp_pos max
+        v9 = ts[e] if e >= 0 else np.float32(0.0)
+        e = max(rec[k, _LAST_ON], rec[k, _LAST_OFF])  # w4 timestamp max
+        v10 = ts[e] if e >= st4 else np.float32(0.0)
+        out[2, k] = np.float32(f2)
+        out[3, k] = v3
+        out[4, k] = np.float32(f4)
+        out[5, k] = v5
+        out[7, k] = np.float32(f7)
+        out[8, k] = v8
+        out[9, k] = v9
+        out[10, k] = v10
+        out[11, k] = np.float32(f11)
+        lo0 = min(lo0, v0)
+        hi0 = max(hi0, v0)
+        lo1 = min(lo1, v1)
+        hi1 = max(hi1, v1)
+        lo6 = min(lo6, v6)
+        hi6 = max(hi6, v6)
+        lo3 = min(lo3, np.float64(v3))
+        hi3 = max(hi3, np.float64(v3))
+        hi5 = max(hi5, np.float64(v5))
+        hi8 = max(hi8, np.float64(v8))
+        hi9 = max(hi9, np.float64(v9))
+        hi10 = max(hi10, np.float64(v10))
+        flags_hi |= f2 | (f4 << 1) | (f7 << 2) | (f11 << 3)
+    low = np.full(CHANNELS, inf)  # minima of the non-negative float32 channels: see below
+    top = np.full(CHANNELS, -inf)
+    low[0], top[0], low[1], top[1], low[6], top[6], low[3], top[3] = lo0, hi0, lo1, hi1, lo6, hi6, lo3, hi3
+    top[5], top[8], top[9], top[10] = hi5, hi8, hi9, hi10
+    for bit, c in ((0, 2), (1, 4), (2, 7), (3, 11)):
+        top[c] = 1.0 if (flags_hi >> bit) & 1 else 0.0
+    # Pixels without events hold 0. The non-negative float32 channels have minimum 0 unless every pixel
+    # was hit; only then is their plane scanned.
+    if m < npix:
+        for c in range(CHANNELS):
+            low[c] = min(low[c], 0.0)
+            top[c] = max(top[c], 0.0)
     else:
-        if low != 0.0:
-            plane[:] = np.float32(0.0 - low)
-        for r in range(rows):
-            plane[pixel[r]] = np.float32(v[r] - low)
+        for c in _EXACT_IN_FLOAT32:
+            if c != 3:
+                low[c] = _plane_min(out[c])
+    if not normalize:
+        for r in range(m):
+            k = pixel[r]
+            v0, v1, v6 = _float64_values(rec, record, k)
+            out[0, k] = np.float32(v0)
+            out[1, k] = np.float32(v1)
+            out[6, k] = np.float32(v6)
+        return
+    for c in _EXACT_IN_FLOAT32:
+        _scale_plane(out[c], low[c], top[c] - low[c])
+    spans = top - low
+    zeros = np.zeros(CHANNELS)
+    for c in (0, 1, 6):
+        zeros[c] = (0.0 - low[c]) / spans[c] if spans[c] > 0 else 0.0 - low[c]
+        if zeros[c] != 0.0:
+            out[c, :] = np.float32(zeros[c])
+    for r in range(m):
+        k = pixel[r]
+        v0, v1, v6 = _float64_values(rec, record, k)
+        out[0, k] = _scaled(v0, low[0], spans[0])
+        out[1, k] = _scaled(v1, low[1], spans[1])
+        out[6, k] = _scaled(v6, low[6], spans[6])
+
+
+@kernel
+def _scaled(v, low, span):
+    """The official (guarded) per-channel scaling of one float64 value, stored as float32."""
+    return np.float32((v - low) / span) if span > 0 else np.float32(v - low)
+
+
+@kernel
+def _scale_plane(plane, low, span):
+    """``_scaled`` over a whole float32 plane in place (a separate loop, so it vectorises)."""
+    if span > 0:
+        for k in range(plane.shape[0]):
+            plane[k] = np.float32((np.float64(plane[k]) - low) / span)
+    else:
+        for k in range(plane.shape[0]):
+            plane[k] = np.float32(np.float64(plane[k]) - low)
+
+
+@kernel
+def _plane_min(plane):
+    low = np.inf
+    for k in range(plane.shape[0]):
+        low = min(low, np.float64(plane[k]))
+    return low
+
+
+def _aligned_record(npix: int) -> np.ndarray:
+    """Per-thread (H·W, 8) float64 scratch whose rows start on 64-byte cache-line boundaries."""
+    raw = scratch("ergo12.record", npix * RECORD_FLOATS * 8 + 64, np.uint8)
+    offset = (-raw.ctypes.data) % 64
+    return raw[offset:offset + npix * RECORD_FLOATS * 8].view(np.float64).reshape(npix, RECORD_FLOATS)
 
 
 def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ERGO12Config()) -> np.ndarray:
@@ -232,16 +314,12 @@ def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ER
     if window.n == 0:
         return np.zeros((CHANNELS, height, width), np.float32)
     npix = int(height) * int(width)
-    # Large buffers come from numpy (huge-page backed), not from inside the kernel.
     out = np.zeros((CHANNELS, npix), np.float32)
-    ints = np.empty((npix, _INT_COLUMNS), np.int32)
-    floats = np.empty((npix, _FLOAT_COLUMNS), np.float64)
-    capacity = min(npix, window.n)
-    seen = np.zeros(npix, np.uint8)
-    pixel = np.empty(capacity, np.int64)
-    values = np.empty((CHANNELS, capacity), np.float64)
-    ts = np.empty(window.n, np.float32)
+    record = _aligned_record(npix)
+    pixel = scratch("ergo12.pixel", min(npix, window.n), np.int64)
+    ts = scratch("ergo12.ts", window.n, np.float32)
     _normalised_times(events.t, ts)
-    _ergo12_kernel(events.x, events.y, events.p, ts, int(height), int(width), bool(config.normalize),
-                   ints, floats, seen, pixel, values, out)
+    with zeroed_scratch("ergo12.seen", npix, np.uint8) as seen:
+        m = _accumulate(events.x, events.y, events.p, ts, int(width), record, seen, pixel)
+    _write_channels(record, pixel, m, ts, window.n, bool(config.normalize), out)
     return out.reshape(CHANNELS, height, width)
