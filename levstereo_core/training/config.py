@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from levstereo_core.config import ConfigError, param
+from levstereo_core.config import ConfigError, field_specs, param
 from levstereo_core.pipeline import REPRESENTATION_NAMES
 
 TRAIN_FUSIONS = ("none", "guided", "concat", "guided_concat", "vsh", "bth", "bth_single")
@@ -73,6 +73,9 @@ class TrainConfig:
     init_checkpoint: str = param("", "start from these weights (e.g. a baseline .pth); empty = seeded init")
 
     def __post_init__(self) -> None:
+        for name, _typ, _default, _description, choices in field_specs(TrainConfig):
+            if choices is not None and getattr(self, name) not in choices:
+                raise ConfigError(f"TrainConfig.{name}: {getattr(self, name)!r} is not one of {', '.join(choices)}")
         positive = ("epochs", "batch_size", "crop_height", "crop_width", "num_events", "checkpoint_every",
                     "log_every")
         for name in positive:
