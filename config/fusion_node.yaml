@@ -28,6 +28,8 @@ fusion_node:
     rectify_events: true
     # LiDAR scans kept to pick the latest at or before t_d
     scan_buffer: 16
+    # QoS reliability of the stream subscriptions (events, camera infos, LiDAR): best_effort = sensor data, matches any publisher; reliable = lossless from a reliable publisher (replay_node) (one of: best_effort, reliable)
+    stream_reliability: "best_effort"
     # subscription queue of each event topic
     event_queue_depth: 500
     # packets per camera waiting for the ingest thread; beyond, the oldest are dropped and counted (bounded memory when ingestion falls behind)
@@ -40,6 +42,8 @@ fusion_node:
     warn_period_s: 5.0
     # run one tiny request at start-up so the numba kernels are loaded before serving
     warm_up: true
+    # Python's thread switch interval (sys.setswitchinterval): short, so the executor thread taking packets never waits long behind the inference and ingest threads for the interpreter lock
+    gil_switch_interval_ms: 0.5
     # nice increment of the inference thread (and the numba threads it starts), so that ingestion keeps up when the CPU is short (0: same priority)
     inference_nice: 10
     # --- fusion.*: levstereo_core.pipeline.FusionConfig
@@ -114,6 +118,8 @@ fusion_node:
     bth.official_shift_ns: 1000
     # add = fictitious events on top of the N real ones (official); keep_total = drop as many of the oldest real events per stream (one of: add, keep_total)
     bth.count_mode: "add"
+    # merge the right stream on a second thread for large streams (same result; helps when a core is free, not on an oversubscribed machine)
+    bth.parallel_merge: true
     # --- vsh.*: levstereo_core.hallucination.vsh.VSHConfig
     # odd patch side around each hint
     vsh.patch_size: 3
@@ -148,12 +154,12 @@ fusion_node:
     classical.channel_std_floor: 0.25
     # cost (0 … 255) given to the expected difference of two random windows
     classical.mismatch_cost: 32.0
-    # semi-global aggregation paths (one of: 4, 8)
-    classical.paths: 8
+    # semi-global aggregation paths (4: horizontal + vertical, 8: + diagonals) (one of: 4, 8)
+    classical.paths: 4
     # penalty for a disparity change of 1 px between neighbours (cost units, 0 … 255)
-    classical.p1: 12
+    classical.p1: 24
     # penalty for a larger disparity change (cost units, ≥ p1)
-    classical.p2: 96
+    classical.p2: 128
     # percent by which the best cost must beat candidates farther than 1 px
     classical.uniqueness_ratio: 5.0
     # left–right check tolerance in px (negative disables the check)

@@ -3,6 +3,9 @@
 # config/lidar_node.yaml`; parameters are read-only after start-up.
 lidar_node:
   ros__parameters:
+    # --- node settings: levstereo_ros.lidar_node.LidarNodeConfig
+    # QoS reliability of the point cloud and camera info subscriptions: best_effort = sensor data, matches any publisher; reliable = lossless from a reliable publisher (replay_node) (one of: best_effort, reliable)
+    stream_reliability: "best_effort"
     # --- hints.*: levstereo_ros.hints.HintsConfig
     # LiDAR -> rectified left camera, 16 row-major values; overrides /tf_static (empty: use /tf_static)
     hints.T_cam_lidar: []

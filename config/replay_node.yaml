@@ -24,9 +24,9 @@ replay_node:
     replay.clock_rate_hz: 200.0
     # topics published reliable + transient local
     replay.latched_topics: ["/tf_static"]
-    # publisher queue depth of every played topic
+    # publisher queue depth of every played topic (0: keep all — lossless for reliable subscribers, which then pace the playback when they fall behind)
     replay.queue_depth: 500
-    # wait until each of these (output) topics has a subscriber before playing
+    # wait until each of these (output) topics has a subscriber ('topic' or 'topic:N' for N) before playing
     replay.wait_for_subscribers: []
     # give up waiting for wait_for_subscribers after this many seconds
     replay.wait_timeout_s: 30.0

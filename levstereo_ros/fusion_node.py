@@ -17,6 +17,7 @@ both streams have passed t_d. Unservable requests are refused with a logged reas
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from collections import deque
@@ -84,6 +85,9 @@ class FusionNodeConfig:
     time_jump_threshold_ns: int = param(1_000_000_000, "stamps stepping back by more than this reset the histories")
     rectify_events: bool = param(True, "rectify events with the camera infos' K, D, R, P (identity maps skipped)")
     scan_buffer: int = param(16, "LiDAR scans kept to pick the latest at or before t_d")
+    stream_reliability: str = param("best_effort", "QoS reliability of the stream subscriptions (events, camera "
+                                    "infos, LiDAR): best_effort = sensor data, matches any publisher; reliable = "
+                                    "lossless from a reliable publisher (replay_node)", choices=qos.STREAM_RELIABILITY)
     event_queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "subscription queue of each event topic")
     inbox_capacity: int = param(4000, "packets per camera waiting for the ingest thread; beyond, the oldest are "
                                 "dropped and counted (bounded memory when ingestion falls behind)")
@@ -91,6 +95,9 @@ class FusionNodeConfig:
     diagnostics_period_s: float = param(1.0, "period of /diagnostics")
     warn_period_s: float = param(5.0, "a repeated warning is logged at most once per this many seconds")
     warm_up: bool = param(True, "run one tiny request at start-up so the numba kernels are loaded before serving")
+    gil_switch_interval_ms: float = param(0.5, "Python's thread switch interval (sys.setswitchinterval): short, so "
+                                          "the executor thread taking packets never waits long behind the "
+                                          "inference and ingest threads for the interpreter lock")
     inference_nice: int = param(10, "nice increment of the inference thread (and the numba threads it starts), so "
                                 "that ingestion keeps up when the CPU is short (0: same priority)")
 
@@ -186,6 +193,8 @@ class FusionNode(Node):
         self.counters = Counters()
         self.throttle = Throttle(self.cfg.warn_period_s)
         self.log = self.get_logger()
+        if self.cfg.gil_switch_interval_ms > 0:
+            sys.setswitchinterval(self.cfg.gil_switch_interval_ms / 1e3)
 
         self.backbone = make_backbone(self.cfg.backbone, **to_mapping(self.backbone_config))
         self._state = threading.RLock()  # histories, calibration, pipeline, scans
@@ -215,7 +224,8 @@ class FusionNode(Node):
         self._diag_wall = time.monotonic()
 
         # ---- ROS interfaces
-        ev_qos = qos.event_qos(self.cfg.event_queue_depth)
+        ev_qos = qos.stream_qos(self.cfg.stream_reliability, self.cfg.event_queue_depth)
+        info_qos = qos.stream_qos(self.cfg.stream_reliability, 5)
         groups = {side: MutuallyExclusiveCallbackGroup() for side in ("left", "right")}
         # raw: the serialized bytes go straight to the ingest thread (no message object per packet)
         self.create_subscription(EventPacket, "events/left", lambda m: self._on_packet("left", m), ev_qos,
@@ -226,13 +236,13 @@ class FusionNode(Node):
         lidar = MutuallyExclusiveCallbackGroup()
         for side in ("left", "right"):
             self.create_subscription(CameraInfo, f"camera/{side}/camera_info",
-                                     lambda m, s=side: self._on_camera_info(s, m), qos.sensor_qos(5),
+                                     lambda m, s=side: self._on_camera_info(s, m), info_qos,
                                      callback_group=misc)
         if self.cfg.hints_source == "hints":
-            self.create_subscription(Image, "lidar/hints", self._on_hint_image, qos.sensor_qos(5),
+            self.create_subscription(Image, "lidar/hints", self._on_hint_image, info_qos,
                                      callback_group=lidar)
         elif self.cfg.hints_source == "points":
-            self.create_subscription(PointCloud2, "lidar/points", self._on_points, qos.sensor_qos(5),
+            self.create_subscription(PointCloud2, "lidar/points", self._on_points, info_qos,
                                      callback_group=lidar)
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, qos.tf_static_qos(),
                                      callback_group=misc)

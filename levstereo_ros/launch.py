@@ -8,17 +8,42 @@
 """
 from __future__ import annotations
 
+import atexit
 import os
 import re
 import signal
 import subprocess
+import sys
 import threading
 import time
+import weakref
 from pathlib import Path
 
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+_LIVE: "weakref.WeakSet" = None  # type: ignore[assignment]
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the parent dies, so no node outlives a killed test or demo."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+def _stop_all() -> None:
+    for proc in list(_LIVE or ()):
+        if proc.running():
+            try:
+                proc.stop(timeout=5.0)
+            except AssertionError:
+                pass
 
 
 def ros_env(domain_id: int) -> dict:
@@ -65,8 +90,14 @@ class NodeProcess:
         self._lines: list[str] = []
         self._lock = threading.Lock()
         self._log = open(self.log_path, "w")
+        global _LIVE
+        if _LIVE is None:
+            _LIVE = weakref.WeakSet()
+            atexit.register(_stop_all)
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     env=ros_env(domain_id), cwd=str(REPO), start_new_session=True)
+                                     env=ros_env(domain_id), cwd=str(REPO), start_new_session=True,
+                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        _LIVE.add(self)
         self._reader = threading.Thread(target=self._pump, daemon=True)
         self._reader.start()
 

@@ -11,6 +11,7 @@ throttled warning and reported on ``/diagnostics``.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -18,6 +19,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from tf2_msgs.msg import TFMessage
 
+from levstereo_core.config import param
 from levstereo_core.occlusion import OcclusionConfig
 from levstereo_ros import qos
 from levstereo_ros.conversions import ConversionError, array_to_image, cloud_fields
@@ -26,9 +28,19 @@ from levstereo_ros.params import as_dict, declare_and_read
 from levstereo_ros.runtime import Counters, Throttle, run
 
 
+@dataclass(frozen=True)
+class LidarNodeConfig:
+    """lidar_node's own settings (the projection settings are hints.* and occlusion.*)."""
+
+    stream_reliability: str = param("best_effort", "QoS reliability of the point cloud and camera info "
+                                    "subscriptions: best_effort = sensor data, matches any publisher; reliable = "
+                                    "lossless from a reliable publisher (replay_node)", choices=qos.STREAM_RELIABILITY)
+
+
 class LidarNode(Node):
     def __init__(self):
         super().__init__("lidar_node")
+        self.node_config: LidarNodeConfig = declare_and_read(self, "", LidarNodeConfig)
         self.config: HintsConfig = declare_and_read(self, "hints", HintsConfig)
         self.occlusion_config = declare_and_read(self, "occlusion", OcclusionConfig)
         self.counters = Counters()
@@ -38,11 +50,12 @@ class LidarNode(Node):
         self._last_scan = None
         self._latency_ms = 0.0
         group = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(PointCloud2, "lidar/points", self._on_points, qos.sensor_qos(5),
+        stream_qos = qos.stream_qos(self.node_config.stream_reliability, 5)
+        self.create_subscription(PointCloud2, "lidar/points", self._on_points, stream_qos,
                                  callback_group=group)
         for side in ("left", "right"):
             self.create_subscription(CameraInfo, f"camera/{side}/camera_info",
-                                     lambda m, s=side: self._on_camera_info(s, m), qos.sensor_qos(5),
+                                     lambda m, s=side: self._on_camera_info(s, m), stream_qos,
                                      callback_group=group)
         self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, qos.tf_static_qos(),
                                  callback_group=group)

@@ -31,8 +31,9 @@ def fusion_sections(backbone: str = "classical") -> list[tuple[str, type]]:
 def lidar_sections() -> list[tuple[str, type]]:
     from levstereo_core.occlusion import OcclusionConfig
     from levstereo_ros.hints import HintsConfig
+    from levstereo_ros.lidar_node import LidarNodeConfig
 
-    return [("hints", HintsConfig), ("occlusion", OcclusionConfig)]
+    return [("", LidarNodeConfig), ("hints", HintsConfig), ("occlusion", OcclusionConfig)]
 
 
 def replay_sections() -> list[tuple[str, type]]:

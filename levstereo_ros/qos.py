@@ -34,8 +34,23 @@ def result_qos(depth: int = 10) -> QoSProfile:
 
 
 def stream_publisher_qos(depth: int = EVENT_QUEUE_DEPTH) -> QoSProfile:
-    """What replay publishes streams with: reliable (matches best-effort and reliable subscribers), keep last."""
+    """What replay publishes streams with: reliable (matches best-effort and reliable subscribers), keep last
+    ``depth`` — or keep all for ``depth`` 0 (lossless: a reliable reader that falls behind slows the publisher)."""
+    if depth <= 0:
+        return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
     return result_qos(depth)
+
+
+STREAM_RELIABILITY = ("best_effort", "reliable")
+
+
+def stream_qos(reliability: str = "best_effort", depth: int = 5) -> QoSProfile:
+    """Subscription QoS of a sensor stream: sensor data (best effort, matches every publisher) or reliable
+    (lossless from a reliable publisher such as replay_node; does not match best-effort drivers)."""
+    if reliability == "reliable":
+        return result_qos(depth)
+    return sensor_qos(depth)
 
 
 def tf_static_qos() -> QoSProfile:
@@ -56,5 +71,5 @@ def clock_qos() -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
-__all__ = ["sensor_qos", "event_qos", "result_qos", "stream_publisher_qos", "tf_static_qos", "latched_qos",
+__all__ = ["sensor_qos", "event_qos", "stream_qos", "STREAM_RELIABILITY", "result_qos", "stream_publisher_qos", "tf_static_qos", "latched_qos",
            "clock_qos", "qos_profile_sensor_data", "EVENT_QUEUE_DEPTH"]

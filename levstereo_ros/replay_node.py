@@ -44,9 +44,10 @@ class ReplayConfig:
     publish_clock: bool = param(True, "publish the recording time on /clock (rosgraph_msgs/Clock)")
     clock_rate_hz: float = param(200.0, "/clock publish rate in wall-clock Hz while playing")
     latched_topics: tuple[str, ...] = param(("/tf_static",), "topics published reliable + transient local")
-    queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "publisher queue depth of every played topic")
+    queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "publisher queue depth of every played topic (0: keep all — "
+                             "lossless for reliable subscribers, which then pace the playback when they fall behind)")
     wait_for_subscribers: tuple[str, ...] = param(
-        (), "wait until each of these (output) topics has a subscriber before playing")
+        (), "wait until each of these (output) topics has a subscriber ('topic' or 'topic:N' for N) before playing")
     wait_timeout_s: float = param(30.0, "give up waiting for wait_for_subscribers after this many seconds")
     start_delay_s: float = param(0.0, "extra wall-clock pause after discovery, before the first message")
     linger_s: float = param(0.5, "keep the publishers alive this long after the last message (reliable delivery)")
@@ -68,6 +69,18 @@ def parse_remaps(entries) -> dict[str, str]:
     return out
 
 
+def parse_subscriber_waits(entries) -> dict[str, int]:
+    """``['topic', 'topic:N']`` → {topic: minimum subscriber count}."""
+    wanted = {}
+    for entry in entries:
+        topic, _, count = entry.partition(":")
+        try:
+            wanted[topic] = max(1, int(count)) if count else 1
+        except ValueError:
+            raise ConfigError(f"replay.wait_for_subscribers entry {entry!r}: expected 'topic' or 'topic:N'") from None
+    return wanted
+
+
 class ReplayNode(Node):
     def __init__(self):
         super().__init__("replay_node")
@@ -82,6 +95,7 @@ class ReplayNode(Node):
         if self.get_parameter("use_sim_time").value:
             self.get_logger().warning("use_sim_time is ignored: replay_node is the clock source")
         self.remaps = parse_remaps(cfg.remap)
+        self._wanted_subscribers = parse_subscriber_waits(cfg.wait_for_subscribers)
         self.done = Future()
         self.exit_status = 0
         self.published = 0
@@ -143,7 +157,8 @@ class ReplayNode(Node):
                                f"{self._reader.duration / 1e9:.2f} s) on {', '.join(topics)}")
 
     def _wait_for_subscribers(self) -> bool:
-        topics = list(self.config.wait_for_subscribers)
+        wanted = self._wanted_subscribers
+        topics = list(wanted)
         if not topics:
             return True
         by_topic = {}
@@ -154,7 +169,7 @@ class ReplayNode(Node):
             self.get_logger().warning(f"wait_for_subscribers: {', '.join(missing)} not played; not waiting for them")
         deadline = time.monotonic() + self.config.wait_timeout_s
         while not self._stop.is_set() and rclpy.ok(context=self.context):
-            waiting = [t for t in topics if t in by_topic and by_topic[t].get_subscription_count() == 0]
+            waiting = [t for t in topics if t in by_topic and by_topic[t].get_subscription_count() < wanted[t]]
             if not waiting:
                 return True
             if time.monotonic() > deadline:
