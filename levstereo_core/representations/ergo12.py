@@ -35,6 +35,7 @@ from levstereo_core.config import param
 from levstereo_core.events import Events
 from levstereo_core.jit import kernel
 from levstereo_core.representations._common import (
+    RepresentationInputError,
     check_window,
     halving_suffix_starts,
     relative_us,
@@ -308,11 +309,18 @@ def _aligned_record(npix: int) -> np.ndarray:
     return raw[offset:offset + npix * RECORD_FLOATS * 8].view(np.float64).reshape(npix, RECORD_FLOATS)
 
 
+MAX_EVENTS = 1 << 27
+"""Windows up to this size keep every per-pixel count of w6 below 2^24 (exact in float32) and every event
+index inside int32."""
+
+
 def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ERGO12Config()) -> np.ndarray:
     """(12, height, width) float32: the ERGO-12 channels of :data:`CHANNEL_TRIPLETS`."""
     window = check_window(events, height, width)
     if window.n == 0:
         return np.zeros((CHANNELS, height, width), np.float32)
+    if window.n > MAX_EVENTS:
+        raise RepresentationInputError(f"ERGO-12 takes at most {MAX_EVENTS} events per window, got {window.n}")
     npix = int(height) * int(width)
     out = np.zeros((CHANNELS, npix), np.float32)
     record = _aligned_record(npix)
