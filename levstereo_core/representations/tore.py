@@ -29,7 +29,7 @@ import numpy as np
 from levstereo_core.config import param
 from levstereo_core.events import Events
 from levstereo_core.jit import kernel
-from levstereo_core.representations._common import RepresentationInputError, check_window
+from levstereo_core.representations._common import RepresentationInputError, check_window, scratch
 
 CHANNELS = 12
 MIN_TIME_US = 150.0
@@ -125,6 +125,63 @@ def _tore_kernel(x, y, p, t, width, depth, normalize, log_min, filled, table, ou
 
 
 @kernel
+def _newest_ages(p, t):
+    """Age (float32 µs) of the most recent ON and OFF event (inf where the polarity has no event)."""
+    n = t.shape[0]
+    ages = np.full(2, np.inf, np.float32)  # group 0 = ON, 1 = OFF
+    found = 0
+    for i in range(n - 1, -1, -1):
+        g = 1 - np.int64(p[i])
+        if ages[g] == np.inf:
+            ages[g] = _age_us(t[n - 1], t[i])
+            found += 1
+            if found == 2:
+                break
+    return ages
+
+
+@kernel
+def _tore_known_range(x, y, p, t, width, depth, normalize, log_min, low, span, filled, table, out):
+    """The common case, one backward pass writing final values: every group has an empty slot somewhere,
+    so its maximum is the empty value and its minimum the value of its newest event (the scaling is
+    monotone in the age). ``low`` / ``span`` float32 per group (span 0: the group is all ones); ``table``
+    (2, L) float32 scratch for the final value of each whole-µs age; other arguments as ``_tore_kernel``."""
+    npix = out.shape[1]
+    empty = _log_age(np.float32(np.inf), log_min)
+    for g in range(2):
+        fill = empty
+        if normalize:
+            fill = np.float32(1.0)  # (E − min) / (E − min), or the zero-range rule
+        out[g * depth:(g + 1) * depth, :] = fill
+    table_len = table.shape[1]
+    for g in range(2):
+        for a in range(table_len):
+            table[g, a] = _final_value(np.float32(a), log_min, low[g], span[g], normalize)
+    sample_time = t[t.shape[0] - 1]
+    for i in range(t.shape[0] - 1, -1, -1):
+        g = 1 - np.int64(p[i])
+        k = np.int64(y[i]) * width + np.int64(x[i])
+        slot = filled[g * npix + k]
+        if slot < depth:
+            filled[g * npix + k] = slot + 1
+            dt = sample_time - t[i]
+            age = dt // 1000
+            if age * 1000 == dt and age < table_len:
+                v = table[g, age]
+            else:
+                v = _final_value(_age_us(sample_time, t[i]), log_min, low[g], span[g], normalize)
+            out[g * depth + slot, k] = v
+
+
+@kernel
+def _final_value(age_us, log_min, low, span, normalize):
+    v = _log_age(age_us, log_min)
+    if not normalize:
+        return v
+    return (v - low) / span if span > 0 else np.float32(1.0)
+
+
+@kernel
 def _finish_slot(row, lengths, slot, low, span, fill, normalize):
     """Queue slot ``slot`` of one group over the image: scaled value where the queue reaches it, else the
     empty value (a small separate kernel so the loop vectorises)."""
@@ -150,9 +207,19 @@ def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreCo
     filled = np.zeros(2 * npix, np.uint8)
     # Age table only where it saves work: fewer whole-µs ages than events that could be queued.
     oldest_us = window.duration_ns // 1000
-    table = np.empty(oldest_us + 1 if oldest_us + 1 <= min(window.n, TABLE_CAP) else 0, np.float32)
+    table_len = oldest_us + 1 if oldest_us + 1 <= min(window.n, TABLE_CAP) else 0
     out = np.empty((2 * depth, npix), np.float32)
-    _tore_kernel(
-        events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize), log_min, filled, table, out
-    )
+    n_on = int(np.count_nonzero(events.p))
+    if max(n_on, window.n - n_on) < depth * npix:  # both groups have an empty slot: the range is known
+        empty = _log_age(np.float32(np.inf), log_min)
+        newest = _newest_ages(events.p, events.t)
+        low = np.array([_log_age(a, log_min) if np.isfinite(a) else empty for a in newest], np.float32)
+        span = (np.float32(empty) - low).astype(np.float32)
+        table = scratch("tore.table", (2, table_len), np.float32)
+        _tore_known_range(events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize),
+                          log_min, low, span, filled, table, out)
+    else:
+        table = scratch("tore.table", table_len, np.float32)
+        _tore_kernel(events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize),
+                     log_min, filled, table, out)
     return out.reshape(2 * depth, height, width)
