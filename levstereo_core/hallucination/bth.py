@@ -208,6 +208,7 @@ def _right_column(x, d, f, splat, k, copies, r):
 
 @kernel
 def _count_events(xs, ys, ds, slots, copies, slot_r, splat, half, height, width, count_l, count_r):
+    """Per-slot event counts of both views, in O(1) per copy (interval intersections, no per-event loop)."""
     for i in range(xs.shape[0]):
         x = np.int64(xs[i])
         y = np.int64(ys[i])
@@ -215,20 +216,21 @@ def _count_events(xs, ys, ds, slots, copies, slot_r, splat, half, height, width,
         f = d - np.floor(d)
         s = slots[i]
         K = np.int64(copies[i])
+        rows = min(y + half, height - 1) - max(y - half, 0) + 1
+        lx_lo = max(x - half, 0)
+        lx_hi = min(x + half, width - 1)
+        n_l = 0
+        n_r = 0
         for k in range(K):
             xc = _right_column(x, d, f, splat, k, K, slot_r[s])
-            for dy in range(-half, half + 1):
-                ly = y + dy
-                if ly < 0 or ly > height - 1:
-                    continue
-                for dx in range(-half, half + 1):
-                    lx = x + dx
-                    if lx < 0 or lx > width - 1:
-                        continue
-                    count_l[s] += 1
-                    rx = xc + dx
-                    if rx >= 0 and rx <= width - 1:
-                        count_r[s] += 1
+            n_l += rows * (lx_hi - lx_lo + 1)
+            # left columns whose right column lx − (x − xc) is inside [0, W − 1]
+            lo = max(lx_lo, x - xc)
+            hi = min(lx_hi, x - xc + width - 1)
+            if hi >= lo:
+                n_r += rows * (hi - lo + 1)
+        count_l[s] += n_l
+        count_r[s] += n_r
 
 
 @kernel
@@ -246,46 +248,53 @@ def _write_events(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height
         s = slots[i]
         t = slot_t[s]
         K = np.int64(copies[i])
+        cl = cur_l[s]  # cursors in registers for the whole hint (no store/load chain per event)
+        cr = cur_r[s]
+        y_lo = max(y - half, 0)
+        y_hi = min(y + half, height - 1)
+        x_lo = max(x - half, 0)
+        x_hi = min(x + half, width - 1)
         for k in range(K):
             xc = _right_column(x, d, f, splat, k, K, slot_r[s])
             ka = k if pa > 1 else 0
-            for dy in range(-half, half + 1):
-                ly = y + dy
-                if ly < 0 or ly > height - 1:
-                    continue
-                for dx in range(-half, half + 1):
-                    lx = x + dx
-                    if lx < 0 or lx > width - 1:
-                        continue
-                    j = (dy + half) * side + (dx + half) if pb > 1 else 0
-                    p = pol[i, ka, j]
-                    c = cur_l[s]
-                    lx_out[c] = lx
-                    ly_out[c] = ly
-                    lt_out[c] = t
-                    lp_out[c] = p
-                    cur_l[s] = c + 1
-                    rx = xc + dx
+            for ly in range(y_lo, y_hi + 1):
+                row = (ly - y + half) * side - x + half
+                for lx in range(x_lo, x_hi + 1):
+                    p = pol[i, ka, row + lx if pb > 1 else 0]
+                    lx_out[cl] = lx
+                    ly_out[cl] = ly
+                    lt_out[cl] = t
+                    lp_out[cl] = p
+                    cl += 1
+                    rx = xc + lx - x
                     if rx >= 0 and rx <= width - 1:
-                        c = cur_r[s]
-                        rx_out[c] = rx
-                        ry_out[c] = ly
-                        rt_out[c] = t
-                        rp_out[c] = p
-                        cur_r[s] = c + 1
+                        rx_out[cr] = rx
+                        ry_out[cr] = ly
+                        rt_out[cr] = t
+                        rp_out[cr] = p
+                        cr += 1
+        cur_l[s] = cl
+        cur_r[s] = cr
 
 
 @kernel
 def _copy_counting(real_t, lo, hi, start, out_t, dst):
-    """out_t[dst:dst + hi − lo] = real_t[lo:hi]; returns how many real_t[i] < real_t[i − 1] for start < i < hi."""
+    """out_t[dst:dst + hi − lo] = real_t[lo:hi]; returns how many real_t[i] < real_t[i − 1] for start < i < hi.
+
+    Written with zero-based views and the previous value carried in a register: this form vectorises and runs at
+    memcpy speed (an offset-indexed loop measured ~1.7× slower).
+    """
+    if hi <= lo:
+        return 0
+    src = real_t[lo:hi]
+    out = out_t[dst:dst + hi - lo]
+    prev = real_t[lo - 1] if lo > start else real_t[lo]
     decreases = 0
-    if lo < hi and lo == start:
-        out_t[dst] = real_t[lo]
-        dst += 1
-        lo += 1
-    for i in range(lo, hi):
-        out_t[dst + i - lo] = real_t[i]
-        decreases += real_t[i] < real_t[i - 1]  # branch-free: the loop vectorises
+    for i in range(hi - lo):
+        v = src[i]
+        out[i] = v
+        decreases += v < prev
+        prev = v
     return decreases
 
 
