@@ -286,6 +286,8 @@ def _scaled(v, low, span):
 @kernel
 def _scale_plane(plane, low, span):
     """``_scaled`` over a whole float32 plane in place (a separate loop, so it vectorises)."""
+    if low == 0.0 and (span == 1.0 or span == 0.0):
+        return  # (v − 0) / 1 and v − 0 leave every value unchanged (flags; times whose maximum is 1)
     if span > 0:
         for k in range(plane.shape[0]):
             plane[k] = np.float32((np.float64(plane[k]) - low) / span)
