@@ -20,7 +20,7 @@ from levstereo_core.evaluation.tables import to_csv, to_markdown
 from levstereo_core.pipeline import FusionConfig, REPRESENTATION_NAMES
 
 DEFAULT_OFFSETS_MS = (3, 13, 32, 61, 100)
-OFFSET_METHODS = ("guided", "vsh", "bth", "bth_single")
+OFFSET_METHODS = ("baseline", "guided", "vsh", "bth", "bth_single")  # baseline: the no-LiDAR reference
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[42])
     parser.add_argument("--num-events", type=int, default=FusionConfig().num_events, help="SBN events per camera")
     parser.add_argument("--panel-frames", nargs="*", type=int, default=None,
-                        help="frame indices to draw qualitative panels for (default: the first frame)")
+                        help="frame indices to draw qualitative panels for (default: the middle frame)")
     parser.add_argument("--max-disparity", type=int, default=192)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--out", required=True, help="output folder")
@@ -108,7 +108,7 @@ def main(args: argparse.Namespace) -> int:
 
     panel_rep = args.representations[0]
     panels = PanelCollector(source, base, panel_rep, args.panel_frames if args.panel_frames is not None
-                            else [frames[0].index])
+                            else [frames[len(frames) // 2].index])
     total = len(args.representations) * len(methods) * len(frames) * len(args.seeds)
     with _progress(total, "table", args.no_progress) as bar:
         grid = evaluate_grid(source, make, args.representations, methods, base_config=base,

@@ -71,8 +71,8 @@ class ArraySource:
             if not np.any(gt > 0):
                 continue  # the official protocol skips frames without valid GT
             hints = self.scan_near(int(t_d) - int(offset_ns))
-            if offset_ns and hints is None:
-                continue  # no scan at this offset for this frame
+            if hints is None and (offset_ns or self.scans):
+                continue  # no scan at this offset for this frame (e.g. a GT frame made for another offset)
             yield EvalFrame(index=i, t_d=int(t_d), gt=gt, hints=hints)
 
     def window(self, side: str, t_d: int, config: FusionConfig) -> Events:

@@ -1,0 +1,68 @@
+"""`levstereo eval` end to end on a tiny simulated recording: the files the paper's experiments need."""
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from levstereo_core.evaluation.sources import bag_source
+from levstereo_core.sim.recording import SimConfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory):
+    from levstereo_core.sim.cli import run
+
+    cfg = SimConfig(width=96, height=72, focal_px=87.0, texture_size=64, duration_s=0.8, seed=5,
+                    moving_s=2.0, static_s=0.5, start_static=False, lidar_azimuth_resolution_deg=0.5,
+                    lidar_view_width_deg=120.0, gt_offsets_ms=(13.0,))
+    out = tmp_path_factory.mktemp("eval") / "tiny"
+    run(cfg, out, progress=False)
+    return out
+
+
+def test_bag_source_pairs_gt_frames_with_scans(tiny_bag):
+    src = bag_source(tiny_bag)
+    aligned = list(src.frames(0))
+    stale = list(src.frames(13_000_000))
+    assert len(aligned) >= 6 and len(stale) >= 6
+    for f in aligned:
+        assert f.hints is not None and abs(f.hints.t_z - f.t_d) <= src.scan_tolerance_ns
+    for f in stale:
+        assert f.t_d - f.hints.t_z == 13_000_000
+    assert {f.t_d for f in aligned}.isdisjoint({f.t_d for f in stale})
+
+
+def test_eval_cli_writes_table_offsets_and_panels(tiny_bag, tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "levstereo_core", "eval", str(tiny_bag), "--backbone", "classical",
+           "--representations", "histogram", "tencode", "--methods", "baseline", "bth", "vsh",
+           "--offsets-ms", "13", "--offset-methods", "baseline", "bth", "bth_single", "--num-events", "20000",
+           "--max-disparity", "32", "--no-progress", "--out", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rows = list(csv.DictReader((out / "table.csv").open()))
+    assert [(r["representation"], r["method"]) for r in rows] == [
+        (rep, m) for rep in ("histogram", "tencode") for m in ("baseline", "bth", "vsh")]
+    assert all(0 <= float(r["1PE"]) <= 100 and float(r["MAE"]) >= 0 for r in rows)
+    by = {(r["representation"], r["method"]): float(r["1PE"]) for r in rows}
+    assert by[("histogram", "bth")] < by[("histogram", "baseline")]  # hallucination helps where events are few
+    md = (out / "table.md").read_text()
+    assert md.count("\n") == 2 + 2 + 1 and "avg. rank" in md and "**" in md
+    offsets = list(csv.DictReader((out / "offsets.csv").open()))
+    assert [(r["method"], r["offset_ms"]) for r in offsets] == [("baseline", "13"), ("bth", "13"),
+                                                                ("bth_single", "13")]
+    assert (out / "offsets.png").stat().st_size > 1000
+    panels = list((out / "panels").glob("*.png"))
+    assert len(panels) == 1 and panels[0].stat().st_size > 1000
+
+
+def test_eval_refuses_learned_only_methods_with_the_classical_backbone(tiny_bag, tmp_path):
+    from levstereo_core.cli import main
+
+    assert main(["eval", str(tiny_bag), "--methods", "concat", "--out", str(tmp_path)]) == 2
