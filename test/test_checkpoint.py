@@ -28,6 +28,15 @@ from levstereo_core.backbones.secff import create
 from levstereo_core.nn.stereo_net import EventStereoMatchingNetwork
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _single_torch_thread():
+    """Tiny tensors: one intra-op thread is as fast, and immune to the shared 2-core machine's contention."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @contextmanager
 def fake_upstream_modules():
     """Stand-ins for ``yacs.config.CfgNode`` and ``easydict.EasyDict`` registered under their real module names
@@ -130,11 +139,11 @@ def test_round_trip_preserves_weights_metadata_and_outputs(tmp_path, rng):
     assert not (tmp_path / "ckpt" / "tencode.pth.partial").exists()
 
 
-@pytest.mark.parametrize("module_prefix", [False, True])
-def test_reads_the_upstream_layout_without_yacs(tmp_path, rng, module_prefix):
+def test_reads_the_upstream_layout_without_yacs(tmp_path, rng):
     net = EventStereoMatchingNetwork(in_channels=12, concentration=True)
     path = tmp_path / "concentration.pth"
-    write_upstream_checkpoint(path, net, concentration=True, module_prefix=module_prefix)
+    # saved from a DataParallel model: keys carry a 'module.' prefix (the other tests write them without)
+    write_upstream_checkpoint(path, net, concentration=True, module_prefix=True)
     assert "yacs" not in sys.modules and "easydict" not in sys.modules
     ckpt = load_checkpoint(path)
     assert ckpt.representation == "concentration"  # MDES stack + concentration net

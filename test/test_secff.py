@@ -17,6 +17,15 @@ from levstereo_core.nn.loss import multiscale_disparity_loss
 from levstereo_core.nn.sparse_conv import SparseConv, project_disparity_to_right
 from levstereo_core.nn.stereo_net import EventStereoMatchingNetwork
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_torch_thread():
+    """Tiny tensors: one intra-op thread is as fast, and immune to the shared 2-core machine's contention."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 # --------------------------------------------------------------------------------------------------------------
 # The spec's state_dict tables (representations_backbone_spec.md §B5 and §A3), transcribed as data.
 # --------------------------------------------------------------------------------------------------------------
