@@ -10,6 +10,8 @@ timestamps are whole microseconds spread over 50 ms, sorted.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from levstereo_core.bench.timing import BenchResult, time_call_ms
@@ -60,6 +62,18 @@ def synthetic_window(
     return Events(x=x, y=y, t=t, p=p.astype(np.int8))
 
 
+def _cpu_ms(fn, repeat: int) -> float:
+    """Median CPU time of the calling thread (ms): unlike wall time, it leaves out waiting for a core,
+    which matters on a shared 2-core machine."""
+    fn()
+    samples = []
+    for _ in range(repeat):
+        t0 = time.thread_time()
+        fn()
+        samples.append(time.thread_time() - t0)
+    return float(np.median(samples) * 1e3)
+
+
 def run(quick: bool) -> list[BenchResult]:
     from levstereo_core import representations as reps
 
@@ -67,13 +81,15 @@ def run(quick: bool) -> list[BenchResult]:
     events = synthetic_window(NUM_EVENTS, HEIGHT, WIDTH, rng)
     repeat = 5 if quick else 30
     results: list[BenchResult] = []
-    note = f"{WIDTH}x{HEIGHT}, {NUM_EVENTS // 1000}k events"
     for name in reps.names():
         if name == "concentration":
             continue
-        ms = time_call_ms(lambda name=name: reps.build(name, events, HEIGHT, WIDTH), repeat=repeat, warmup=2)
+        build = lambda name=name: reps.build(name, events, HEIGHT, WIDTH)  # noqa: E731
+        ms = time_call_ms(build, repeat=repeat, warmup=2)
+        cpu = _cpu_ms(build, repeat)
         target = HISTOGRAM_TARGET_MS if name == "histogram" else TARGET_MS
-        results.append(BenchResult(f"representation {name}", ms, "ms", target=target, note=note))
+        results.append(BenchResult(f"representation {name}", ms, "ms", target=target,
+                                   note=f"{WIDTH}x{HEIGHT}, {NUM_EVENTS // 1000}k events; thread CPU {cpu:.2f} ms"))
     results.extend(_concentration_results(events, quick))
     return results
 
@@ -81,13 +97,14 @@ def run(quick: bool) -> list[BenchResult]:
 def _concentration_results(events: Events, quick: bool) -> list[BenchResult]:
     from levstereo_core.representations import concentration, mdes
 
+    repeat = 5 if quick else 30
+    mdes_ms = time_call_ms(lambda: mdes.to_mdes(events, HEIGHT, WIDTH), repeat=repeat, warmup=2)
     stack = mdes.to_mdes(events, HEIGHT, WIDTH)
     net = concentration.get_net(concentration.ConcentrationConfig())
     net_ms = time_call_ms(lambda: concentration.concentrate(stack, net), repeat=1 if quick else 3, warmup=1)
-    mdes_ms = time_call_ms(lambda: mdes.to_mdes(events, HEIGHT, WIDTH), repeat=5 if quick else 30, warmup=2)
     return [
         BenchResult("representation concentration: MDES part", mdes_ms, "ms", target=TARGET_MS,
                     note=f"{WIDTH}x{HEIGHT}, {NUM_EVENTS // 1000}k events"),
         BenchResult("representation concentration: ConcentrationNet forward", net_ms, "ms",
-                    note=f"torch CPU, 1x12x{HEIGHT}x{WIDTH}, untrained weights"),
+                    note=f"torch CPU, 1x12x{HEIGHT}x{WIDTH}, untrained weights, no target"),
     ]

@@ -19,11 +19,14 @@ everything else, torch_scatter sums in event order): ``t_s`` is computed in floa
 (the kernel converts explicitly), the sums run in float64 in event order per pixel and polarity, squares are
 ``t_s · t_s``. Zero duration (official 0/0 = NaN): ``t_s = 0``.
 
-Algorithm: per window one forward pass builds compact per-pixel statistics of the hit pixels (ON/OFF counts,
-last ON/OFF index, ordered float64 sums of ``t_s`` and ``t_s²`` per polarity), from which every triplet
-follows; for the suffix windows w4 and w5 only "last event" facts are needed, and the last event of a suffix
-is the pixel's last event when its index is inside the suffix, so they reuse w0. Only hit pixels are
-visited when writing.
+Algorithm: one forward pass over the events fills a 64-byte record per hit pixel with exactly what the
+twelve triplets need (last OFF / ON index and counts over w0, last OFF index and occupancy of w1, OFF
+occupancy and ordered ON sums of w2, ordered OFF sums of w3, counts of w6). The suffix windows w4 and w5 need
+only "last event" facts, and the last event of a suffix is the pixel's last event when its index lies in
+the suffix. torch_scatter's ``max`` of times is the last event's time because times never decrease. A sweep
+over the hit pixels in raster order then computes the values: the nine channels whose values are float32
+numbers (flags, counts, times) are written raw and scaled in place once their range is known; ch0, ch1 and
+ch6 (float64 means and variances) are computed again and written scaled by a second sweep.
 """
 from __future__ import annotations
 
@@ -63,10 +66,6 @@ CHANNEL_TRIPLETS: tuple[tuple[int, str, str], ...] = (
     (1, "count", "mean"),
 )
 """(window, function, aggregation) of channels 0..11."""
-
-_LAST_EVENT_ONLY = {("timestamp", "max"), ("timestamp_pos", "max"), ("timestamp_neg", "max"),
-                    ("count", "mean"), ("count_pos", "mean"), ("count_neg", "mean")}
-"""Triplets decided by the pixel's last (ON / OFF) event in the window alone."""
 
 
 @dataclass(frozen=True)
