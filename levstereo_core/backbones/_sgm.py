@@ -21,13 +21,25 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from levstereo_core.jit import kernel, parallel_kernel
+from levstereo_core.jit import kernel, kernel_with, parallel_kernel
 
 SENTINEL = np.uint16(0x3FFF)
 """Path cost outside the disparity range (the d−1 / d+1 neighbours of the first/last candidate): never minimal."""
 
 
 # ----------------------------------------------------------------------------------------------- quantisation
+@kernel_with(fastmath={"reassoc", "contract"})
+def _row_sums(v):
+    """Σ v and Σ v² of a float32 row (reassociated, i.e. vectorised; no finite-math assumption, so NaN/inf
+    still propagate to the sums)."""
+    a = np.float32(0.0)
+    b = np.float32(0.0)
+    for x in range(v.shape[0]):
+        a += v[x]
+        b += v[x] * v[x]
+    return a, b
+
+
 @kernel
 def _count_nonfinite(v):
     n = 0
@@ -54,11 +66,7 @@ def channel_statistics(left, right):
         c = (task // H) % C
         y = task % H
         v = left[c, y] if view == 0 else right[c, y]
-        a = np.float32(0.0)  # float32 row sums vectorise; rows are short enough for their precision
-        b = np.float32(0.0)
-        for x in range(W):
-            a += v[x]
-            b += v[x] * v[x]
+        a, b = _row_sums(v)  # float32 row sums: rows are short enough for their precision
         if np.isfinite(a) and np.isfinite(b):
             s1[task] = a
             s2[task] = b
@@ -125,6 +133,42 @@ def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q
                 qr[j] = 0
 
 
+@parallel_kernel
+def block_mean(stack, factor, out):
+    """Mean over ``factor × factor`` blocks of each channel: (C, H, W) float32 → out (C, H // f, W // f)."""
+    C, h, w = out.shape
+    W = stack.shape[2]
+    inv = np.float32(1.0 / (factor * factor))
+    for task in numba.prange(C * h):
+        c = task // h
+        y = task % h
+        col = np.zeros(W, np.float32)  # vertical sums first: contiguous, vectorised
+        for dy in range(factor):
+            for x in range(W):
+                col[x] += stack[c, y * factor + dy, x]
+        for x in range(w):
+            acc = np.float32(0.0)
+            for dx in range(factor):
+                acc += col[x * factor + dx]
+            out[c, y, x] = acc * inv
+
+
+@parallel_kernel
+def level_histograms(q_left, q_right_mirror, row_step):
+    """Per-channel histogram of the quantised values of both views (every ``row_step``-th row): (C, 256) int64."""
+    H, C, W = q_left.shape
+    hist = np.zeros((C, 256), np.int64)
+    for c in numba.prange(C):
+        h = hist[c]
+        for y in range(0, H, row_step):
+            ql = q_left[y, c]
+            qr = q_right_mirror[y, c]
+            for x in range(W):
+                h[ql[x]] += 1
+                h[qr[x]] += 1
+    return hist
+
+
 # ----------------------------------------------------------------------------------------------- texture
 @parallel_kernel
 def texture_map(q_left, radius, grad, out):
@@ -175,27 +219,28 @@ def texture_map(q_left, radius, grad, out):
 
 # ----------------------------------------------------------------------------------------------- cost
 @kernel
-def _pixel_cost_row(q_left, q_right_mirror, y, truncation, worst, row):
-    """Per-pixel cost of row y: Σ_c min(|qL − qR|, T) for every (x, d) (uint16 (W, D)); ``worst`` where x − d < 0."""
+def _pixel_cost_row(q_left, q_right_mirror, y, truncation, worst, d_offset, row):
+    """Per-pixel cost of row y: Σ_c min(|qL − qR|, T) for every (x, k) (uint16 (W, D)) of the candidates
+    ``d = d_offset + k``; ``worst`` where x − d < 0."""
     H, C, W = q_left.shape
     D = row.shape[1]
     t = np.uint8(truncation)
+    # Direct (unsigned) indexing instead of per-pixel slices: a slice is a new array object with reference
+    # counting, which costs more than the arithmetic here; unsigned indices also need no wraparound check.
     for x in range(W):
-        r = row[x]
-        n_in = min(D, x + 1)
+        n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
+        base = np.uint64(W - 1 - x + d_offset)
         for d in range(D):
-            r[d] = 0
-        base = W - 1 - x
+            row[x, d] = 0
         for c in range(C):
             lv = q_left[y, c, x]
-            qr = q_right_mirror[y, c, base:base + D]
             for d in range(n_in):
+                rv = q_right_mirror[y, c, base + d]
                 # unsigned |a − b| = max − min keeps the arithmetic in 8/16-bit lanes
-                rv = qr[d]
                 a = np.uint8(max(lv, rv) - min(lv, rv))
-                r[d] = np.uint16(r[d] + min(a, t))
-        for d in range(n_in, D):
-            r[d] = np.uint16(worst)
+                row[x, d] = np.uint16(row[x, d] + min(a, t))
+        for d in range(n_in, np.uint64(D)):
+            row[x, d] = np.uint16(worst)
 
 
 @kernel
@@ -211,22 +256,16 @@ def _box_row(row, radius, out):
     for x in range(1, W):
         xa = min(x + radius, W - 1)
         xs = max(x - radius - 1, 0)
-        prev = out[x - 1]
-        add = row[xa]
-        sub = row[xs]
-        cur = out[x]
         for d in range(D):
-            cur[d] = np.uint16(prev[d] + add[d] - sub[d])
+            out[x, d] = np.uint16(out[x - 1, d] + row[xa, d] - row[xs, d])
 
 
 @kernel
 def _add_rows(acc, add):
     W, D = acc.shape
     for x in range(W):
-        a = acc[x]
-        b = add[x]
         for d in range(D):
-            a[d] = np.uint16(a[d] + b[d])
+            acc[x, d] = np.uint16(acc[x, d] + add[x, d])
 
 
 @kernel
@@ -235,26 +274,23 @@ def _roll_rows(vsum, slot, new, factor, out):
     W, D = vsum.shape
     f = np.float32(factor)
     for x in range(W):
-        v = vsum[x]
-        s = slot[x]
-        n = new[x]
-        o = out[x]
         for d in range(D):
-            t = np.uint16(v[d] + n[d] - s[d])
-            v[d] = t
-            s[d] = n[d]
-            o[d] = np.uint8(min(np.float32(t) * f, np.float32(255.0)))
+            t = np.uint16(vsum[x, d] + new[x, d] - slot[x, d])
+            vsum[x, d] = t
+            slot[x, d] = new[x, d]
+            out[x, d] = np.uint8(min(np.float32(t) * f, np.float32(255.0)))
 
 
 @parallel_kernel
-def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_block, cost):
+def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_block, d_offset, cost):
     """Window cost: box sum over (2r+1)² of the per-pixel channel-summed truncated absolute differences.
 
     ``cost[y, x, d] = min(255, ⌊factor · Σ_window Σ_c min(|qL_c(x) − qR_c(x−d)|, T)⌋)`` (uint8); the window is
     clipped (replicated) at the image border, candidates with ``x − d < 0`` get the worst cost. The window sum
     must fit in uint16 (the caller guarantees ``(2r+1)² · C · T < 2^16``).
 
-    Args: q_left (H, C, W), q_right_mirror (H, C, W + D) uint8; cost (H, W, D) uint8 output.
+    Args: q_left (H, C, W), q_right_mirror (H, C, W + D_full) uint8; d_offset: disparity of candidate 0
+    (candidates ``d_offset … d_offset + D − 1``, at most D_full − 1); cost (H, W, D) uint8 output.
     """
     H, W, D = cost.shape
     C = q_left.shape[1]
@@ -272,13 +308,13 @@ def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_b
         # row then rolls the window by one row
         for k in range(n_ring):
             yy = min(max(y_begin - 1 - radius + k, 0), H - 1)
-            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, pix)
+            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
             _box_row(pix, radius, ring[k])
             _add_rows(vsum, ring[k])
         oldest = 0
         for y in range(y_begin, y_end):
             yy = min(y + radius, H - 1)
-            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, pix)
+            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
             _box_row(pix, radius, box)
             _roll_rows(vsum, ring[oldest], box, factor, cost[y])
             oldest = (oldest + 1) % n_ring
@@ -309,68 +345,72 @@ def apply_cost_penalty(cost, ys, xs, penalty):
 
 # ----------------------------------------------------------------------------------------------- selection
 @kernel
-def _right_winners(row, best, arg):
-    """Right-view winner of one row: ``arg[W−1−xr] = argmin_d row[xr + d, d]`` (smallest d on ties), uint16.
+def _right_winners(row, d_offset, best, arg):
+    """Right-view winner of one row: ``arg[W−1−xr] = argmin_k row[xr + d_offset + k, k]`` (smallest k on ties).
 
-    Indexed mirrored (``W−1−xr``) so that for a fixed left pixel x the candidates d touch one contiguous slice.
+    Indexed mirrored (``W−1−xr``) so that for a fixed left pixel x the candidates k touch one contiguous run.
     """
     W, D = row.shape
     for j in range(W):
         best[j] = 0xFFFF
         arg[j] = 0
     for x in range(W):
-        base = W - 1 - x
-        n_in = min(D, x + 1)
-        r = row[x]
-        b = best[base:base + n_in]
-        a = arg[base:base + n_in]
+        base = np.uint64(W - 1 - x + d_offset)
+        n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
         for d in range(n_in):
-            v = r[d]
-            better = v < b[d]
-            b[d] = v if better else b[d]
-            a[d] = np.uint16(d) if better else a[d]
+            v = row[x, d]
+            j = base + d
+            b = best[j]
+            better = v < b
+            best[j] = v if better else b
+            arg[j] = np.uint16(d) if better else arg[j]
 
 
 @kernel
-def _select_row(row, valid, uniqueness, lr_tolerance, subpixel, best_right, arg_right, out):
+def _select_row(row, valid, d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_right, arg_right, out):
     """Winner-takes-all of one row (W, D) uint16 into out (W,) float32 (0 = invalid); see :func:`select_disparity`."""
     W, D = row.shape
     keep = (100.0 - uniqueness) / 100.0
+    open_low = d_offset > 0  # the candidate range was cut: a winner on a cut edge may be a minimum outside it
+    open_high = d_offset + D < d_full
     if lr_tolerance >= 0:
-        _right_winners(row, best_right, arg_right)
+        _right_winners(row, d_offset, best_right, arg_right)
     for x in range(W):
         out[x] = 0.0
-        if not valid[x]:
+        mode = valid[x]
+        if mode == 0:
             continue
-        r = row[x]
+        checked = mode == 1  # 2: a hinted pixel, whose hint is the evidence (no uniqueness / left–right test)
         best = np.uint16(0xFFFF)
         for d in range(D):
-            best = min(best, r[d])
+            best = min(best, row[x, d])
         first = np.uint16(0xFFFF)  # smallest d reaching the minimum (a vectorisable masked min)
         for d in range(D):
-            first = min(first, np.uint16(d) if r[d] == best else np.uint16(0xFFFF))
+            first = min(first, np.uint16(d) if row[x, d] == best else np.uint16(0xFFFF))
         bd = np.int64(first)
-        if bd > x:  # the right pixel would lie outside the image
+        if d_offset + bd > x:  # the right pixel would lie outside the image
             continue
-        if uniqueness > 0:
+        if (bd == 0 and open_low) or (bd == D - 1 and open_high):
+            continue
+        if uniqueness > 0 and checked:
             second = np.uint16(0xFFFF)
             lo = bd - 1
             hi = bd + 1
             for d in range(D):
-                v = r[d] if (d < lo or d > hi) else np.uint16(0xFFFF)
+                v = row[x, d] if (d < lo or d > hi) else np.uint16(0xFFFF)
                 second = min(second, v)
             if second != 0xFFFF and np.float64(second) * keep < np.float64(best):
                 continue
-        disp = np.float64(bd)
+        disp = np.float64(d_offset + bd)
         if subpixel and 0 < bd < D - 1:
-            cm = np.float64(r[bd - 1])
-            c0 = np.float64(r[bd])
-            cp = np.float64(r[bd + 1])
+            cm = np.float64(row[x, bd - 1])
+            c0 = np.float64(row[x, bd])
+            cp = np.float64(row[x, bd + 1])
             denom = cm + cp - 2.0 * c0
             if denom > 0:
                 off = (cm - cp) / (2.0 * denom)
                 disp += min(max(off, -0.5), 0.5)
-        if lr_tolerance >= 0:
+        if lr_tolerance >= 0 and checked:
             xr = np.int64(np.floor(x - disp + 0.5))
             if xr < 0:
                 continue
@@ -382,7 +422,7 @@ def _select_row(row, valid, uniqueness, lr_tolerance, subpixel, best_right, arg_
 
 
 @parallel_kernel
-def select_disparity(total, valid_mask, uniqueness, lr_tolerance, subpixel, out):
+def select_disparity(total, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel, out):
     """Winner-takes-all with uniqueness test, left–right check and parabola sub-pixel refinement.
 
     (The matcher fuses this into the second half of the aggregation; this stand-alone form selects from a full
@@ -390,7 +430,11 @@ def select_disparity(total, valid_mask, uniqueness, lr_tolerance, subpixel, out)
 
     Args:
         total: (H, W, D) uint16 aggregated cost.
-        valid_mask: (H, W) bool; False → invalid whatever the match (no content).
+        valid_mask: (H, W) uint8: 0 → invalid whatever the match (no content); 1 → select with all tests;
+            2 → select without the uniqueness and left–right tests (a hinted pixel: the hint is the evidence).
+        d_offset: disparity of candidate 0; d_full: the full candidate count (``max_disparity``). When the
+            candidates ``d_offset … d_offset + D − 1`` are a cut of ``0 … d_full − 1``, winners on a cut edge are
+            rejected (the true minimum may lie outside).
         uniqueness: percent; the best cost must beat every candidate farther than 1 px from it by this margin
             (invalid if ``second · (100 − uniqueness)/100 < best``, as OpenCV's SGBM).
         lr_tolerance: max |d_left − d_right| (px) of the left–right check (< 0 disables it); the right-view
@@ -402,7 +446,8 @@ def select_disparity(total, valid_mask, uniqueness, lr_tolerance, subpixel, out)
     for y in numba.prange(H):
         best_right = np.empty(W, np.uint16)
         arg_right = np.empty(W, np.uint16)
-        _select_row(total[y], valid_mask[y], uniqueness, lr_tolerance, subpixel, best_right, arg_right, out[y])
+        _select_row(total[y], valid_mask[y], d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_right,
+                    arg_right, out[y])
 
 
 # ----------------------------------------------------------------------------------------------- aggregation
@@ -412,20 +457,33 @@ class SweepState:
     ``vert[x]`` holds the vertical path at column x; the diagonal paths are stored in place by diagonal
     (``diag_a[(x − y) mod (W+1)]``, ``diag_b[(x + y) mod (W+1)]``), so a pixel reads its predecessor from
     the slot it then overwrites, and the whole state stays small enough for the L2 cache. Vectors carry a
-    sentinel before the first and after the last candidate.
+    sentinel before the first and after the last candidate. Storage is allocated for ``max_candidates`` and
+    :meth:`shaped` returns C-contiguous views for fewer candidates (no reallocation when the range changes).
     """
 
-    def __init__(self, width: int, num_disparities: int):
-        W, D = width, num_disparities
-        self.vert = np.empty((W, D + 2), np.uint16)
-        self.diag_a = np.empty((W + 1, D + 2), np.uint16)
-        self.diag_b = np.empty((W + 1, D + 2), np.uint16)
+    def __init__(self, width: int, max_candidates: int):
+        W, D = width, max_candidates
+        self.width = W
+        self._vert = np.empty(W * (D + 2), np.uint16)
+        self._diag_a = np.empty((W + 1) * (D + 2), np.uint16)
+        self._diag_b = np.empty((W + 1) * (D + 2), np.uint16)
+        self._scratch = np.empty(6 * (D + 2), np.uint16)  # horizontal ping-pong, new vert / diag_a / diag_b, sum
+        self._row = np.empty(W * D, np.uint16)  # the completed aggregated row (second half)
         self.mins = np.empty((3, W + 1), np.uint16)
-        self.scratch = np.empty((6, D + 2), np.uint16)  # horizontal ping-pong + new vert / diag_a / diag_b
-        self.row = np.empty((W, D), np.uint16)  # the completed aggregated row (second half)
         self.best_right = np.empty(W, np.uint16)
         self.arg_right = np.empty(W, np.uint16)
+        self.shaped(D)
+
+    def shaped(self, num_candidates: int) -> "SweepState":
+        """Set the candidate count (≤ the allocated one) and reset every path to 'fresh'."""
+        W, D = self.width, int(num_candidates)
+        self.vert = self._vert[:W * (D + 2)].reshape(W, D + 2)
+        self.diag_a = self._diag_a[:(W + 1) * (D + 2)].reshape(W + 1, D + 2)
+        self.diag_b = self._diag_b[:(W + 1) * (D + 2)].reshape(W + 1, D + 2)
+        self.scratch = self._scratch[:6 * (D + 2)].reshape(6, D + 2)
+        self.row = self._row[:W * D].reshape(W, D)
         self.reset()
+        return self
 
     def reset(self) -> None:
         for buf in (self.vert, self.diag_a, self.diag_b, self.scratch):
@@ -443,13 +501,17 @@ def _fresh(vec):
 
 @kernel
 def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, p1_, p2_,
-                vert, diag_a, diag_b, mins, scratch, row, valid_mask, uniqueness, lr_tolerance, subpixel,
-                best_right, arg_right, out):
+                vert, diag_a, diag_b, mins, scratch, row, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
+                subpixel, best_right, arg_right, out):
     """Aggregate ``n_rows`` rows from ``y_first`` downwards (forward sweep) or upwards (``backward``).
 
     Forward sweep paths: left→right, top→bottom and the diagonals from (y−1, x−1) and (y−1, x+1); the backward
     sweep has the mirrored four. First half (``second_half`` False): write the path sum into ``total``. Second
     half: add ``total`` (the other sweep's paths) and select the disparity of each completed row into ``out``.
+
+    ``scratch`` rows: 0/1 horizontal path ping-pong, 2/3/4 new vertical/diagonal vectors, 5 the path sum.
+    Everything is indexed directly (no per-pixel array views: their reference counting would cost more than
+    the arithmetic).
     """
     H, W, D = cost.shape
     M = W + 1
@@ -460,28 +522,20 @@ def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, 
         # paths entering the image on this row start fresh: the horizontal one at its first pixel, the
         # diagonals at the column they come from (their slot still holds a path of an older row)
         hp = 0
-        _fresh(scratch[0])
+        for d in range(1, D + 1):
+            scratch[0, d] = 0
         m_h = np.uint16(0)
         if diagonals:
-            xa = W - 1 if backward else 0
-            xb = 0 if backward else W - 1
-            sa = (xa - y) % M
-            sb = (xb + y) % M
-            _fresh(diag_a[sa])
-            _fresh(diag_b[sb])
+            sa = ((W - 1 if backward else 0) - y) % M
+            sb = ((0 if backward else W - 1) + y) % M
+            for d in range(1, D + 1):
+                diag_a[sa, d] = 0
+                diag_b[sb, d] = 0
             mins[1, sa] = 0
             mins[2, sb] = 0
-        tgt = total[y] if not second_half else row
         for i in range(W):
             x = W - 1 - i if backward else i
-            cx = cost[y, x]
-            tx = tgt[x]
-            sx = total[y, x]
-            hprev = scratch[hp]
-            hcur = scratch[1 - hp]
-            vprev = vert[x]
-            vnew = scratch[2]
-            snew = scratch[5]
+            hq = 1 - hp
             m_v = mins[0, x]
             mh2 = np.uint16(m_h + p2)
             mv2 = np.uint16(m_v + p2)
@@ -490,10 +544,6 @@ def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, 
             if diagonals:
                 sa = (x - y) % M
                 sb = (x + y) % M
-                aprev = diag_a[sa]
-                bprev = diag_b[sb]
-                anew = scratch[3]
-                bnew = scratch[4]
                 m_a = mins[1, sa]
                 m_b = mins[2, sb]
                 ma2 = np.uint16(m_a + p2)
@@ -501,61 +551,63 @@ def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, 
                 n_a = np.uint16(0xFFFF)
                 n_b = np.uint16(0xFFFF)
                 for d in range(1, D + 1):
-                    c = np.uint16(cx[d - 1])
-                    u = min(min(hprev[d], mh2), np.uint16(min(hprev[d - 1], hprev[d + 1]) + p1))
+                    c = np.uint16(cost[y, x, d - 1])
+                    u = min(min(scratch[hp, d], mh2), np.uint16(min(scratch[hp, d - 1], scratch[hp, d + 1]) + p1))
                     lh = np.uint16(c + u - m_h)
-                    u = min(min(vprev[d], mv2), np.uint16(min(vprev[d - 1], vprev[d + 1]) + p1))
+                    u = min(min(vert[x, d], mv2), np.uint16(min(vert[x, d - 1], vert[x, d + 1]) + p1))
                     lv = np.uint16(c + u - m_v)
-                    u = min(min(aprev[d], ma2), np.uint16(min(aprev[d - 1], aprev[d + 1]) + p1))
+                    u = min(min(diag_a[sa, d], ma2), np.uint16(min(diag_a[sa, d - 1], diag_a[sa, d + 1]) + p1))
                     la = np.uint16(c + u - m_a)
-                    u = min(min(bprev[d], mb2), np.uint16(min(bprev[d - 1], bprev[d + 1]) + p1))
+                    u = min(min(diag_b[sb, d], mb2), np.uint16(min(diag_b[sb, d - 1], diag_b[sb, d + 1]) + p1))
                     lb = np.uint16(c + u - m_b)
-                    hcur[d] = lh
-                    vnew[d] = lv
-                    anew[d] = la
-                    bnew[d] = lb
+                    scratch[hq, d] = lh
+                    scratch[2, d] = lv
+                    scratch[3, d] = la
+                    scratch[4, d] = lb
                     n_h = min(n_h, lh)
                     n_v = min(n_v, lv)
                     n_a = min(n_a, la)
                     n_b = min(n_b, lb)
-                    snew[d] = np.uint16(lh + lv + la + lb)
+                    scratch[5, d] = np.uint16(lh + lv + la + lb)
                 for d in range(1, D + 1):
-                    vprev[d] = vnew[d]
-                    aprev[d] = anew[d]
-                    bprev[d] = bnew[d]
+                    vert[x, d] = scratch[2, d]
+                    diag_a[sa, d] = scratch[3, d]
+                    diag_b[sb, d] = scratch[4, d]
                 mins[1, sa] = n_a
                 mins[2, sb] = n_b
             else:
                 for d in range(1, D + 1):
-                    c = np.uint16(cx[d - 1])
-                    u = min(min(hprev[d], mh2), np.uint16(min(hprev[d - 1], hprev[d + 1]) + p1))
+                    c = np.uint16(cost[y, x, d - 1])
+                    u = min(min(scratch[hp, d], mh2), np.uint16(min(scratch[hp, d - 1], scratch[hp, d + 1]) + p1))
                     lh = np.uint16(c + u - m_h)
-                    u = min(min(vprev[d], mv2), np.uint16(min(vprev[d - 1], vprev[d + 1]) + p1))
+                    u = min(min(vert[x, d], mv2), np.uint16(min(vert[x, d - 1], vert[x, d + 1]) + p1))
                     lv = np.uint16(c + u - m_v)
-                    hcur[d] = lh
-                    vnew[d] = lv
+                    scratch[hq, d] = lh
+                    scratch[2, d] = lv
                     n_h = min(n_h, lh)
                     n_v = min(n_v, lv)
-                    snew[d] = np.uint16(lh + lv)
+                    scratch[5, d] = np.uint16(lh + lv)
                 for d in range(1, D + 1):
-                    vprev[d] = vnew[d]
-            # summing into the target in a separate loop keeps the (aliasing) total row out of the main loop,
-            # which LLVM then vectorises
+                    vert[x, d] = scratch[2, d]
+            # the sum goes to its target in a separate loop: with the aliasing total row in the main loop,
+            # LLVM would not vectorise it
             if second_half:
                 for d in range(D):
-                    tx[d] = np.uint16(sx[d] + snew[d + 1])
+                    row[x, d] = np.uint16(total[y, x, d] + scratch[5, d + 1])
             else:
                 for d in range(D):
-                    tx[d] = snew[d + 1]
+                    total[y, x, d] = scratch[5, d + 1]
             mins[0, x] = n_v
             m_h = n_h
-            hp = 1 - hp
+            hp = hq
         if second_half:
-            _select_row(row, valid_mask[y], uniqueness, lr_tolerance, subpixel, best_right, arg_right, out[y])
+            _select_row(row, valid_mask[y], d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_right,
+                        arg_right, out[y])
 
 
 @parallel_kernel
-def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, uniqueness, lr_tolerance, subpixel, out,
+def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
+                         subpixel, out,
                          fvert, fdiag_a, fdiag_b, fmins, fscratch, frow, fbest, farg,
                          bvert, bdiag_a, bdiag_b, bmins, bscratch, brow, bbest, barg):
     """Semi-global aggregation of ``cost`` (H, W, D) uint8 (4 or 8 paths) and disparity selection into ``out``.
@@ -573,9 +625,11 @@ def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, uniqueness,
                 y0 = 0 if phase == 0 else mid
                 n = mid if phase == 0 else H - mid
                 _sweep_rows(cost, total, y0, n, False, second, diagonals, p1, p2, fvert, fdiag_a, fdiag_b, fmins,
-                            fscratch, frow, valid_mask, uniqueness, lr_tolerance, subpixel, fbest, farg, out)
+                            fscratch, frow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel,
+                            fbest, farg, out)
             else:  # backward sweep: rows H−1 … mid, then mid−1 … 0
                 y0 = H - 1 if phase == 0 else mid - 1
                 n = H - mid if phase == 0 else mid
                 _sweep_rows(cost, total, y0, n, True, second, diagonals, p1, p2, bvert, bdiag_a, bdiag_b, bmins,
-                            bscratch, brow, valid_mask, uniqueness, lr_tolerance, subpixel, bbest, barg, out)
+                            bscratch, brow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel,
+                            bbest, barg, out)

@@ -21,6 +21,7 @@ disparity in pixels, 0 = invalid. Candidates are ``0 … max_disparity − 1``; 
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 from dataclasses import dataclass
 
@@ -45,19 +46,23 @@ class ClassicalConfig:
     max_disparity: int = param(192, "number of disparity candidates (0 … max_disparity − 1), as the paper's backbone")
     cost: str = param("sad", "matching cost: sad = truncated absolute differences summed over channels",
                       choices=("sad",))
-    window_radius: int = param(2, "cost window radius r: (2r+1)² pixels (0 … 7)")
+    window_radius: int = param(3, "cost window radius r: (2r+1)² pixels (0 … 7)")
     truncation: float = param(0.5, "per-channel absolute difference truncation, fraction of a channel's range")
     normalisation_sigma: float = param(3.0, "per-channel range mapped to the 8-bit levels: mean ± k·std")
-    paths: int = param(8, "semi-global aggregation paths", choices=(4, 8))
-    p1: int = param(6, "penalty for a disparity change of 1 px between neighbours (cost units, 0 … 255)")
-    p2: int = param(48, "penalty for a larger disparity change (cost units, ≥ p1)")
+    channel_std_floor: float = param(0.25, "per-channel scale floor, fraction of the largest channel std (0 … 1)")
+    mismatch_cost: float = param(32.0, "cost (0 … 255) given to the expected difference of two random windows")
+    paths: int = param(4, "semi-global aggregation paths (4: horizontal + vertical, 8: + diagonals)", choices=(4, 8))
+    p1: int = param(24, "penalty for a disparity change of 1 px between neighbours (cost units, 0 … 255)")
+    p2: int = param(128, "penalty for a larger disparity change (cost units, ≥ p1)")
     uniqueness_ratio: float = param(5.0, "percent by which the best cost must beat candidates farther than 1 px")
     lr_tolerance: int = param(1, "left–right check tolerance in px (negative disables the check)")
     subpixel: bool = param(True, "parabola sub-pixel refinement")
-    min_texture: float = param(0.1, "minimum window texture (fraction of one channel's range) to attempt a match")
+    content_radius: int = param(6, "a pixel is matched only if its (2r+1)² neighbourhood has texture (events)")
+    min_texture: float = param(0.1, "minimum neighbourhood texture (fraction of one channel's range) to match")
     guided_k: float = param(10.0, "Guided: peak of the Gaussian weight at the hint (paper: 10)")
     guided_c: float = param(0.1, "Guided: Gaussian width in px (paper: 0.1)")
     guided_cost_scale: float = param(1.0, "Guided: cost units per unit of −log weight (λ)")
+    prune_range: bool = param(True, "search only the disparity range seen by a fast 1/4-resolution pass")
     num_threads: int = param(0, "numba threads (0 = all available)")
 
     def __post_init__(self) -> None:
@@ -65,8 +70,14 @@ class ClassicalConfig:
             raise ConfigError(f"max_disparity must be in 1 … 1024, got {self.max_disparity}")
         if not 0 <= self.window_radius <= 7:
             raise ConfigError(f"window_radius must be in 0 … 7, got {self.window_radius}")
+        if not 0 <= self.content_radius <= 64:
+            raise ConfigError(f"content_radius must be in 0 … 64, got {self.content_radius}")
         if not 0 < self.truncation <= 1:
             raise ConfigError(f"truncation must be in (0, 1], got {self.truncation}")
+        if not 0 < self.mismatch_cost <= 255:
+            raise ConfigError(f"mismatch_cost must be in (0, 255], got {self.mismatch_cost}")
+        if not 0 <= self.channel_std_floor <= 1:
+            raise ConfigError(f"channel_std_floor must be in [0, 1], got {self.channel_std_floor}")
         if not self.normalisation_sigma > 0:
             raise ConfigError(f"normalisation_sigma must be positive, got {self.normalisation_sigma}")
         if not (0 <= self.p1 <= self.p2 <= 2048):
@@ -82,19 +93,38 @@ class ClassicalConfig:
 
 
 class _Workspace:
-    """Large buffers reused between calls of the same size (page-faulting 180 MB per call would cost ~40 ms)."""
+    """Large buffers reused between calls of the same size (page-faulting 180 MB per call would cost ~40 ms).
+
+    Cost and aggregation volumes are allocated for all ``max_disparity`` candidates; a pruned candidate range
+    uses a C-contiguous prefix of the same memory.
+    """
 
     def __init__(self, channels: int, height: int, width: int, num_disparities: int):
         C, H, W, D = channels, height, width, num_disparities
         self.key = (C, H, W, D)
         self.q_left = np.empty((H, C, W), np.uint8)
         self.q_right_mirror = np.empty((H, C, W + D), np.uint8)
-        self.cost = np.empty((H, W, D), np.uint8)
-        self.total = np.empty((H, W, D), np.uint16)
+        self._cost = np.empty(H * W * D, np.uint8)
+        self._total = np.empty(H * W * D, np.uint16)
         self.texture = np.empty((H, W), np.float32)
         self.gradient = np.empty((H, W), np.int32)
         self.forward = _sgm.SweepState(W, D)
         self.backward = _sgm.SweepState(W, D)
+
+    def volumes(self, num_candidates: int) -> tuple[np.ndarray, np.ndarray]:
+        """(cost (H, W, n) uint8, total (H, W, n) uint16) views for ``n`` candidates."""
+        _, H, W, _ = self.key
+        n = H * W * num_candidates
+        return (self._cost[:n].reshape(H, W, num_candidates), self._total[:n].reshape(H, W, num_candidates))
+
+
+COARSE_FACTOR = 4
+"""Downscale factor of the range-estimation pass."""
+RANGE_QUANTILE = 0.005
+"""The estimated range spans these quantiles of the coarse disparities (robust to a few outliers)."""
+RANGE_MARGIN_PX, RANGE_MARGIN_FRACTION = 6.0, 0.05
+"""Margin added on both sides of the estimated range: coarse disparities are ±2 px apart, objects seen only
+at full resolution are slightly nearer or farther."""
 
 
 class ClassicalBackbone:
@@ -105,6 +135,9 @@ class ClassicalBackbone:
         self.max_disparity = self.config.max_disparity
         self._workspace: _Workspace | None = None
         self._lock = threading.Lock()  # one prediction at a time per instance (shared buffers)
+        self._coarse: ClassicalBackbone | None = None
+        self.last_candidates: tuple[int, int] = (0, self.max_disparity)
+        """``(first disparity, number of candidates)`` searched by the last :meth:`predict`."""
 
     # ------------------------------------------------------------------------------------------- checks
     @staticmethod
@@ -126,7 +159,8 @@ class ClassicalBackbone:
         right = np.ascontiguousarray(right, dtype=np.float32)
         return left, right
 
-    def _check_hints(self, hints, shape) -> np.ndarray | None:
+    @staticmethod
+    def _check_hints(hints, shape) -> np.ndarray | None:
         if hints is None:
             return None
         h = np.asarray(hints)
@@ -155,45 +189,140 @@ class ClassicalBackbone:
             raise StackError(f"stacks contain {nonfinite} non-finite values (NaN/inf)")
         levels = max(1, 255 // C)
         k = float(cfg.normalisation_sigma)
-        with np.errstate(divide="ignore"):
-            scale = np.where(std > 0, levels / (2.0 * k * np.where(std > 0, std, 1.0)), 0.0)
-        offset = np.where(std > 0, mean - k * std, 0.0)
+        # a nearly empty channel (e.g. the newest MDES windows) must not have its few values amplified to the
+        # full range: its scale is floored at a fraction of the richest channel's
+        spread = np.maximum(std, cfg.channel_std_floor * float(std.max())) if std.max() > 0 else std
+        safe = np.where(spread > 0, spread, 1.0)
+        scale = np.where(std > 0, levels / (2.0 * k * safe), 0.0)
+        offset = np.where(std > 0, mean - k * safe, 0.0)
         _sgm.quantise_pair(left, right, offset, scale, levels, self.max_disparity, ws.q_left, ws.q_right_mirror)
         return levels
 
-    def matching_cost(self, left_stack, right_stack) -> np.ndarray:
-        """The uint8 (H, W, D) cost volume of a pair (a view into the workspace; valid until the next call)."""
-        left, right = self._check_pair(left_stack, right_stack)
-        C, H, W = left.shape
-        ws = self._workspace_for(C, H, W)
-        levels = self._quantise(left, right, ws)
-        self._cost(ws, C, levels)
-        return ws.cost
+    def _cost_factor(self, ws: _Workspace, levels: int, truncation: int) -> float:
+        """Scale of the uint8 cost: the expected window cost of a *random* mismatch maps to ``mismatch_cost``.
 
-    def _cost(self, ws: _Workspace, C: int, levels: int) -> None:
+        The expected truncated difference of two random pixels, Σ_c Σ_ij p_c(i) p_c(j) min(|i − j|, T), follows
+        from each channel's level histogram. Sparse stacks (most pixels empty in most channels) have small raw
+        differences and dense ones large; this scale makes the costs, and so the penalties P1/P2, mean the same
+        for every representation and event density.
+        """
+        cfg = self.config
+        n_win = (2 * cfg.window_radius + 1) ** 2
+        C = ws.q_left.shape[1]
+        hist = _sgm.level_histograms(ws.q_left, ws.q_right_mirror, 4).astype(np.float64)  # a row sample
+        p = hist / np.maximum(hist.sum(axis=1, keepdims=True), 1.0)
+        lv = np.arange(256)
+        dist = np.minimum(np.abs(lv[:, None] - lv[None, :]), truncation).astype(np.float64)
+        expected = float(np.einsum("ci,ij,cj->", p, dist, p))  # per pixel, summed over channels
+        worst = n_win * C * truncation  # the window-sum bound
+        if expected <= 0:
+            return 255.0 / worst
+        # never compress below the plain bound scaling (255 = worst possible)
+        return max(cfg.mismatch_cost / (n_win * expected), 255.0 / worst)
+
+    def _cost(self, ws: _Workspace, C: int, levels: int, d_offset: int, cost: np.ndarray) -> None:
         cfg = self.config
         r = cfg.window_radius
         trunc = max(1, int(round(cfg.truncation * levels)))
-        n_win = (2 * r + 1) ** 2
-        # window sum ≤ n_win·C·trunc (< 2^16 since C·levels ≤ 255 and n_win ≤ 225); that bound maps to 255.
-        factor = 255.0 / (n_win * C * trunc)
-        rows_per_block = max(8, -(-ws.cost.shape[0] // 8))  # 8 blocks: few border re-computations, balanced
-        _sgm.matching_cost(ws.q_left, ws.q_right_mirror, r, trunc, factor, rows_per_block, ws.cost)
+        # window sums stay < 2^16 (C·levels ≤ 255, (2r+1)² ≤ 225); the uint8 cost saturates at 255
+        factor = self._cost_factor(ws, levels, trunc)
+        rows_per_block = max(8, -(-cost.shape[0] // 8))  # 8 blocks: few border re-computations, balanced
+        _sgm.matching_cost(ws.q_left, ws.q_right_mirror, r, trunc, factor, rows_per_block, d_offset, cost)
 
-    def _guide(self, ws: _Workspace, hints: np.ndarray) -> np.ndarray:
-        """Guided modulation at the hinted pixels; returns the hinted-pixel mask."""
+    def matching_cost(self, left_stack, right_stack) -> np.ndarray:
+        """The uint8 (H, W, max_disparity) cost volume of a pair (a copy; 0 = best, 255 = worst)."""
+        left, right = self._check_pair(left_stack, right_stack)
+        C, H, W = left.shape
+        with self._lock:
+            ws = self._workspace_for(C, H, W)
+            levels = self._quantise(left, right, ws)
+            cost, _ = ws.volumes(self.max_disparity)
+            self._cost(ws, C, levels, 0, cost)
+            return cost.copy()
+
+    def _guide(self, cost: np.ndarray, hints: np.ndarray, d_offset: int) -> np.ndarray:
+        """Guided modulation of the candidates ``d_offset + k`` at the hinted pixels; returns the hint mask."""
         cfg = self.config
         mask = hints > 0
         ys, xs = np.nonzero(mask)
         if ys.size == 0:
             return mask
-        values = hints[ys, xs][None, :]  # (1, N): the penalty is per hinted pixel only, not a dense volume
+        # (1, N): the penalty is computed for the hinted pixels only, not as a dense volume; the candidate
+        # index k = δ − d_offset, so the hints shift by d_offset (the range always contains every hint)
+        values = (hints[ys, xs] - np.float32(d_offset))[None, :]
         penalty = guided.guided_cost_penalty(
-            self.max_disparity, values, k=cfg.guided_k, c=cfg.guided_c, scale=1, cost_scale=cfg.guided_cost_scale
-        )  # (D, 1, N)
-        penalty = np.ascontiguousarray(penalty[:, 0, :].T)  # (N, D)
-        _sgm.apply_cost_penalty(ws.cost, ys.astype(np.int64), xs.astype(np.int64), penalty)
+            cost.shape[2], values, k=cfg.guided_k, c=cfg.guided_c, scale=1, cost_scale=cfg.guided_cost_scale
+        )  # (n, 1, N)
+        penalty = np.ascontiguousarray(penalty[:, 0, :].T)  # (N, n)
+        _sgm.apply_cost_penalty(cost, ys.astype(np.int64), xs.astype(np.int64), penalty)
         return mask
+
+    def _candidate_range(self, left: np.ndarray, right: np.ndarray, hints: np.ndarray | None) -> tuple[int, int]:
+        """``(first disparity, count)`` to search: the full range, or the range seen by a 1/4-resolution pass.
+
+        The coarse pass matches block-averaged stacks with ``max_disparity / 4`` candidates; the range spans
+        its confident disparities (0.5 … 99.5 % quantiles, ×4) and every hint, plus a margin of 6 px + 5 %.
+        Too little coarse content, or a range near the full one, gives the full range. Pixels whose true
+        disparity lies outside are rejected by the selection (winner on a cut edge), not given a wrong value.
+        """
+        cfg = self.config
+        D = self.max_disparity
+        f = COARSE_FACTOR
+        C, H, W = left.shape
+        h, w = H // f, W // f
+        d_coarse = -(-D // f)
+        if not cfg.prune_range or h < 8 or w < 2 * d_coarse or D < 64:
+            return 0, D
+        if self._coarse is None:
+            self._coarse = ClassicalBackbone(dataclasses.replace(
+                cfg, max_disparity=d_coarse, prune_range=False, window_radius=1, subpixel=True,
+                content_radius=max(1, cfg.content_radius // f), uniqueness_ratio=max(cfg.uniqueness_ratio, 10.0)))
+        small_l = np.empty((C, h, w), np.float32)
+        small_r = np.empty((C, h, w), np.float32)
+        _sgm.block_mean(left, f, small_l)
+        _sgm.block_mean(right, f, small_r)
+        coarse = self._coarse._match(small_l, small_r, None, 0, d_coarse)
+        found = coarse[coarse > 0] * f
+        if found.size < max(20, 0.002 * h * w):
+            return 0, D
+        lo, hi = np.quantile(found, [RANGE_QUANTILE, 1.0 - RANGE_QUANTILE])
+        if hints is not None:
+            hinted = hints[hints > 0]
+            if hinted.size:
+                lo, hi = min(lo, float(hinted.min()) - 1.0), max(hi, float(hinted.max()) + 1.0)
+        margin = RANGE_MARGIN_PX + RANGE_MARGIN_FRACTION * (hi - lo)
+        first = max(0, int(np.floor(lo - margin)))
+        last = min(D, int(np.ceil(hi + margin)) + 1)
+        count = -(-(last - first) // 16) * 16  # whole 16-lane vectors in the inner loops
+        if count >= 0.8 * D:
+            return 0, D
+        first = max(0, min(first, D - count))
+        return first, count
+
+    def _match(self, left: np.ndarray, right: np.ndarray, hints: np.ndarray | None, d_offset: int,
+               count: int) -> np.ndarray:
+        """Match the candidates ``d_offset … d_offset + count − 1`` (checked, contiguous float32 inputs)."""
+        cfg = self.config
+        C, H, W = left.shape
+        ws = self._workspace_for(C, H, W)
+        cost, total = ws.volumes(count)
+        levels = self._quantise(left, right, ws)
+        self._cost(ws, C, levels, d_offset, cost)
+        _sgm.texture_map(ws.q_left, cfg.content_radius, ws.gradient, ws.texture)
+        # 0: no content (invalid), 1: match with every test, 2: hinted (the hint vouches for the match)
+        content = (ws.texture > cfg.min_texture * levels).view(np.uint8)
+        if hints is not None:
+            hinted = self._guide(cost, hints, d_offset)
+            content = np.where(hinted, np.uint8(2), content)
+        f = ws.forward.shaped(count)
+        b = ws.backward.shaped(count)
+        out = np.empty((H, W), np.float32)
+        _sgm.aggregate_and_select(
+            cost, total, cfg.paths == 8, cfg.p1, cfg.p2, content, d_offset, self.max_disparity,
+            float(cfg.uniqueness_ratio), cfg.lr_tolerance, cfg.subpixel, out,
+            f.vert, f.diag_a, f.diag_b, f.mins, f.scratch, f.row, f.best_right, f.arg_right,
+            b.vert, b.diag_a, b.diag_b, b.mins, b.scratch, b.row, b.best_right, b.arg_right)
+        return out
 
     # ------------------------------------------------------------------------------------------- predict
     def predict(self, left_stack, right_stack, hints=None) -> np.ndarray:
@@ -202,12 +331,13 @@ class ClassicalBackbone:
         Args:
             left_stack, right_stack: (C, H, W) event stacks (any representation, any value range), float32
                 preferred (other numeric dtypes are converted).
-            hints: optional (H, W) float32 sparse disparities (0 = no hint): Guided modulation of the costs;
-                hinted pixels count as content.
+            hints: optional (H, W) float32 sparse disparities (0 = no hint): Guided modulation of the costs.
+                A hinted pixel is matched even without texture and without the uniqueness / left–right tests
+                (the hint is independent evidence; the right view has no hint to agree with).
 
         Returns:
             (H, W) float32 disparity in pixels of the left view, 0 where invalid (no texture, ambiguous or
-            inconsistent match, or the match would fall outside the right image).
+            inconsistent match, or the match would fall outside the right image or the searched range).
         """
         cfg = self.config
         left, right = self._check_pair(left_stack, right_stack)
@@ -216,23 +346,9 @@ class ClassicalBackbone:
         with self._lock:
             if cfg.num_threads:
                 numba.set_num_threads(min(cfg.num_threads, numba.config.NUMBA_NUM_THREADS))
-            ws = self._workspace_for(C, H, W)
-            levels = self._quantise(left, right, ws)
-            self._cost(ws, C, levels)
-            _sgm.texture_map(ws.q_left, max(cfg.window_radius, 1), ws.gradient, ws.texture)
-            content = ws.texture >= cfg.min_texture * levels
-            if hint_map is not None:
-                content |= self._guide(ws, hint_map)
-            ws.forward.reset()
-            ws.backward.reset()
-            f, b = ws.forward, ws.backward
-            out = np.empty((H, W), np.float32)
-            _sgm.aggregate_and_select(
-                ws.cost, ws.total, cfg.paths == 8, cfg.p1, cfg.p2, content, float(cfg.uniqueness_ratio),
-                cfg.lr_tolerance, cfg.subpixel, out,
-                f.vert, f.diag_a, f.diag_b, f.mins, f.scratch, f.row, f.best_right, f.arg_right,
-                b.vert, b.diag_a, b.diag_b, b.mins, b.scratch, b.row, b.best_right, b.arg_right)
-        return out
+            first, count = self._candidate_range(left, right, hint_map)
+            self.last_candidates = (first, count)
+            return self._match(left, right, hint_map, first, count)
 
     def __repr__(self) -> str:
         return f"ClassicalBackbone({self.config})"

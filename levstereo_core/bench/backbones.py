@@ -45,6 +45,8 @@ class SyntheticPair:
         polarity_left, polarity_right: (H, W) int8 in {−1, 0, +1} (0 where no event).
         age_left, age_right: (H, W) float32 in [0, 1] (0 = newest), where an event is.
         empty_left: (H, W) bool, left pixels on a surface without events (no content by construction).
+        visible_right: (H, W) bool, left pixels whose scene point is seen by the right camera (not occluded,
+            not outside the right image) — the "non-occluded" pixels of stereo benchmarks.
     """
 
     disparity: np.ndarray
@@ -55,6 +57,7 @@ class SyntheticPair:
     age_left: np.ndarray
     age_right: np.ndarray
     empty_left: np.ndarray
+    visible_right: np.ndarray
 
 
 def _event_field(rng: np.random.Generator, height: int, width: int, density: float, blur: float):
@@ -131,7 +134,11 @@ def synthetic_pair(rng: np.random.Generator, height: int = 480, width: int = 640
         return disp.astype(np.float32), occv, polv, agev
 
     d_left, occ_l, pol_l, age_l = render(False)
-    _, occ_r, pol_r, age_r = render(True)
+    d_right, occ_r, pol_r, age_r = render(True)
+    xr = np.rint(np.arange(W)[None, :] - d_left).astype(np.int64)
+    inside = (xr >= 0) & (xr < W)
+    seen = np.take_along_axis(d_right, np.clip(xr, 0, W - 1), axis=1)
+    visible_right = inside & (np.abs(seen - d_left) < 1.0)
     # pixels on a surface without events (the empty rectangle, the empty background band)
     empty_left = np.zeros((H, W), bool)
     if empty_regions:
@@ -144,7 +151,7 @@ def synthetic_pair(rng: np.random.Generator, height: int = 480, width: int = 640
             if np.isfinite(x0) and f[0].any():
                 empty_left[int(y0):int(y1), int(x0):int(x1)] = False
     return SyntheticPair(d_left, occ_l, occ_r, pol_l.astype(np.int8), pol_r.astype(np.int8),
-                         age_l.astype(np.float32), age_r.astype(np.float32), empty_left)
+                         age_l.astype(np.float32), age_r.astype(np.float32), empty_left, visible_right)
 
 
 def render_stacks(pair: SyntheticPair, style: str) -> tuple[np.ndarray, np.ndarray]:
