@@ -37,7 +37,9 @@ def _byte_array(data) -> array.array:
     """Bytes-like → ``array.array('B')`` (what rclpy stores uint8[] as; assigning it avoids a per-element check)."""
     if isinstance(data, array.array) and data.typecode == "B":
         return data
-    return array.array("B", memoryview(np.ascontiguousarray(data, dtype=np.uint8)).cast("B"))
+    out = array.array("B")
+    out.frombytes(memoryview(np.ascontiguousarray(data, dtype=np.uint8)).cast("B"))  # one memcpy
+    return out
 
 
 def as_uint8(data) -> np.ndarray:

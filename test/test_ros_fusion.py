@@ -86,6 +86,7 @@ def rig(tmp_path_factory):
     from event_camera_msgs.msg import EventPacket
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo, PointCloud2
+    from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Header
     from stereo_msgs.msg import DisparityImage
 
@@ -97,12 +98,14 @@ def rig(tmp_path_factory):
     peer = Peer(DOMAIN, "fusion_peer")
     rel = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     out = {"bth": peer.collect(DisparityImage, "/disparity", rel),
-           "none": peer.collect(DisparityImage, "/none/disparity", rel)}
+           "none": peer.collect(DisparityImage, "/none/disparity", rel),
+           "timer": peer.collect(DisparityImage, "/timer/disparity", rel)}
     diags = peer.collect(DiagnosticArray, "/diagnostics", rel, maxlen=40)
     pubs = {"left": peer.publisher(EventPacket, "/events/left", qos.result_qos(500)),
             "right": peer.publisher(EventPacket, "/events/right", qos.result_qos(500)),
             "cloud": peer.publisher(PointCloud2, "/lidar/points", qos.result_qos(10)),
             "request": peer.publisher(Header, "/disparity/request", qos.result_qos(20)),
+            "clock": peer.publisher(Clock, "/clock", qos.clock_qos()),
             "info_left": peer.publisher(CameraInfo, "/camera/left/camera_info", qos.result_qos(5)),
             "info_right": peer.publisher(CameraInfo, "/camera/right/camera_info", qos.result_qos(5))}
     calib = StereoCalibration.from_focal_baseline(W, H, F, B, cx=CX, cy=CY)
@@ -119,12 +122,19 @@ def rig(tmp_path_factory):
             **COMMON, "fusion.method": "none", "hints_source": "none"},
             remaps={"disparity": "/none/disparity", "disparity/image": "/none/disparity/image",
                     "disparity/image_color": "/none/disparity/image_color"}),
+        # requests from a 20 Hz timer on the simulated clock the test publishes, and one at every scan
+        "timer": NodeProcess("fusion_node", DOMAIN, log_dir, node_name="fusion_timer", params={
+            **COMMON, "rate_hz": 20.0, "use_sim_time": True, "serve_on_scan": True, "fusion.method": "bth",
+            "hints_source": "points", "hints.T_cam_lidar": [float(v) for v in T.reshape(-1)]},
+            remaps={"disparity": "/timer/disparity", "disparity/image": "/timer/disparity/image",
+                    "disparity/image_color": "/timer/disparity/image_color", "disparity/request": "/timer/request"}),
     }
     scene = Scene()
     try:
-        for key in ("left", "right", "request", "info_left", "info_right"):
-            peer.wait_for_subscribers(pubs[key], 2)
-        peer.wait_for_subscribers(pubs["cloud"], 1)
+        for key in ("left", "right", "info_left", "info_right"):
+            peer.wait_for_subscribers(pubs[key], 3)
+        peer.wait_for_subscribers(pubs["request"], 2)
+        peer.wait_for_subscribers(pubs["cloud"], 2)
         for node in nodes.values():
             node.wait_for_log("calibration 160x120", 60)
             node.wait_for_log("ready to serve", 60)
@@ -187,15 +197,18 @@ class Rig:
             self.pubs["cloud"].publish(make_point_cloud(_scan_points(20.0), stamp_ns=stamp, frame_id="lidar"))
             self.request(stamp)
             time.sleep(0.1)
-            d_bth, d_none = self.diag("fusion_bth"), self.diag("fusion_none")
-            if all(int(d.get(f"packets_{side}", 0)) >= 1 for d in (d_bth, d_none) for side in ("left", "right")) \
-                    and int(d_bth.get("scans", 0)) >= 1 \
+            d_bth, d_none, d_timer = (self.diag(n) for n in ("fusion_bth", "fusion_none", "fusion_timer"))
+            if all(int(d.get(f"packets_{side}", 0)) >= 1 for d in (d_bth, d_none, d_timer)
+                   for side in ("left", "right")) \
+                    and all(int(d.get("scans", 0)) >= 1 for d in (d_bth, d_timer)) \
                     and all(int(d.get("requests_topic", 0)) >= 1 for d in (d_bth, d_none)):
                 return
-            assert time.monotonic() < deadline, f"priming failed: {d_bth} {d_none}"
+            assert time.monotonic() < deadline, f"priming failed: {d_bth} {d_none} {d_timer}"
 
     def play_scene(self) -> None:
-        from levstereo_ros.conversions import make_point_cloud
+        from rosgraph_msgs.msg import Clock
+
+        from levstereo_ros.conversions import make_point_cloud, ns_to_stamp
 
         s = self.scene
         scans = list(SCANS)
@@ -208,8 +221,9 @@ class Rig:
             for side in ("left", "right"):
                 self.pubs[side].publish(s.packet(side, s.noise(t, EVENTS_PER_PACKET)))
                 self.sent[side] += 1
+            self.pubs["clock"].publish(Clock(clock=ns_to_stamp(T0_ROS + k * PACKET_NS)))
             time.sleep(0.004)
-        for name in ("fusion_bth", "fusion_none"):
+        for name in ("fusion_bth", "fusion_none", "fusion_timer"):
             for side in ("left", "right"):
                 # every packet arrived (the priming ones included): nothing was lost on the way
                 self.wait_counter(name, f"packets_{side}", self.sent[side] + 1)
@@ -315,3 +329,25 @@ def test_time_going_backwards_resets_the_histories(rig):
     t_d = T0_ROS - back + 3 * PACKET_NS
     rig.request(t_d)
     assert rig.result("bth", t_d).shape == (H, W)
+
+
+def test_timer_on_the_simulated_clock_and_requests_at_each_scan(rig):
+    """rate_hz = 20 on use_sim_time: t_d = the published /clock every 50 ms of simulated time; serve_on_scan adds
+    one request at each scan time."""
+    stamps = rig.peer.wait_for(lambda: (lambda v: v if len(v) >= 8 else None)(
+        sorted({_stamp(m) for m in list(rig.out["timer"])})), 90, "timer and scan disparities")
+    scene = [t for t in stamps if T0_ROS <= t < T0_ROS + SCENE_NS]
+    for dt, _d in SCANS:  # the scan requests, at exactly the scan times
+        assert T0_ROS + dt in scene
+    timer = [t for t in scene if t - T0_ROS not in {dt for dt, _ in SCANS}]
+    assert len(timer) >= 4  # 400 ms of simulated time at 20 Hz (the first ticks may precede the events)
+    assert all(t % PACKET_NS == 0 for t in timer)  # timer times are clock values the test published
+    gaps = np.diff(timer)
+    assert np.median(gaps) == pytest.approx(50_000_000, rel=0.25)
+    d = rig.diag("fusion_timer")
+    assert int(d.get("requests_timer", 0)) >= 4 and int(d.get("requests_scan", 0)) >= 2
+    # diagnostics name every quantity of the issue
+    for key in ("event_rate_left_ev_per_s", "history_span_left_s", "scan_age_ms", "request_lag_ms_p50",
+                "inference_ms_p50", "late_events_dropped_left", "late_events_inserted_left"):
+        assert key in d, key
+

@@ -1,0 +1,49 @@
+"""Node benchmarks: request → publish latency of fusion_node at 640×480 and a real-time replay of two 5 Mev/s
+streams (lag, lost packets, peak RSS).
+
+The ROS side lives in :mod:`levstereo_ros.benchmark` and runs in a subprocess (the core never imports rclpy),
+so this needs the workspace environment (``. scripts/env.sh``; ``make bench`` sources it).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from levstereo_core.bench.timing import BenchResult
+
+
+def _run(scenario: str, quick: bool, timeout_s: float) -> dict:
+    cmd = [sys.executable, "-m", "levstereo_ros.benchmark", scenario] + (["--quick"] if quick else [])
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"node benchmark {scenario!r} failed (status {proc.returncode}):\n"
+                           f"{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    return json.loads(lines[-1])
+
+
+def run(quick: bool) -> list[BenchResult]:
+    results: list[BenchResult] = []
+    try:
+        lat = _run("latency", quick, 900)
+    except (RuntimeError, subprocess.TimeoutExpired, FileNotFoundError) as exc:
+        return [BenchResult("fusion_node benchmarks", float("nan"), "", note=f"could not run: {exc}"[:300])]
+    note = f"classical, BTH, SBN 500k, 640x480, {lat['n']} requests"
+    results.append(BenchResult("fusion_node request->publish latency p50", lat["p50_ms"], "ms", note=note))
+    results.append(BenchResult("fusion_node request->publish latency p99", lat["p99_ms"], "ms", target=400.0,
+                               note=note))
+    rt = _run("realtime", quick, 900)
+    note = (f"2 x 5 Mev/s, 1 ms packets, {rt['duration_s']:.0f} s, {rt['disparities']} disparities at the "
+            f"10 Hz timer")
+    results.append(BenchResult("real-time replay: request lag, first third (median)", rt["lag_first_third_ms"],
+                               "ms", note=note))
+    results.append(BenchResult("real-time replay: request lag, last third (median)", rt["lag_last_third_ms"],
+                               "ms", note="no growing lag: compare with the first third"))
+    results.append(BenchResult("real-time replay: packets lost", float(rt["packets_lost"]), "packets",
+                               note=f"of {2 * rt['packets_published_per_camera']} published"))
+    results.append(BenchResult("real-time replay: fusion_node peak RSS", rt["peak_rss_mb"], "MiB",
+                               note="history capacity 4M events per camera"))
+    return results
