@@ -36,7 +36,7 @@ import numpy as np
 from levstereo_core.config import ConfigError, param
 from levstereo_core.geometry import HintMap, hint_points
 from levstereo_core.hallucination._pool import OUTPUT_POOL
-from levstereo_core.jit import kernel
+from levstereo_core.jit import kernel, kernel_with
 from levstereo_core.occlusion import visible_hints
 
 __all__ = ["VSHConfig", "VSHError", "vsh", "value_range"]
@@ -76,22 +76,8 @@ class VSHConfig:
 
 # ---------------------------------------------------------------------------------------------- range
 # Min/max over float32 values via a monotone int32 key (k = b ^ ((b >> 31) & 0x7fffffff) orders the bit
-# patterns like the floats): integer min/max reductions vectorise, float ones do not in numba, so the fused
-# copy + range pass runs at memcpy speed.
-@kernel
-def _copy_minmax_keys(src, dst):
-    """dst[:] = src[:] on int32 views of float32 data; returns the (min, max) keys of src."""
-    lo = np.int32(0x7FFFFFFF)
-    hi = np.int32(-0x80000000)
-    for i in range(src.shape[0]):
-        b = src[i]
-        dst[i] = b
-        k = b ^ ((b >> np.int32(31)) & np.int32(0x7FFFFFFF))
-        lo = min(lo, k)
-        hi = max(hi, k)
-    return lo, hi
-
-
+# patterns like the floats): integer min/max reductions vectorise, float ones do not in numba, so the range pass
+# runs at memory speed.
 @kernel
 def _minmax_keys(src):
     lo = np.int32(0x7FFFFFFF)
@@ -164,77 +150,124 @@ def value_range(left_stack: np.ndarray, right_stack: np.ndarray, config: VSHConf
 
 
 # ---------------------------------------------------------------------------------------------- kernel
-@kernel
-def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
-    """Blend the patterns into ``left``/``right`` (C, H, W) float32 in place. ``values`` (n, C, 1 or P²) float64.
+@kernel_with(inline="always")  # inlined into the loops below: one call per hint and channel would dominate
+def _blend_hint(lj, rj, i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half):
+    """Blend hint ``i`` into channel ``j`` (planes ``lj``, ``rj``: (H, W) float32).
 
-    Per channel, hints in the given (row-major) order, then patch rows and columns. The official loop is
-    hint-major (hint, then channel), but channels never interact, so sweeping one channel plane at a time gives
-    bit-identical results with far better memory locality (one plane pair stays in cache while the sweep moves
-    down the rows; hint-major order touches 12 planes per hint). The patch order within a hint is kept: it
-    matters where splatted right-view writes of neighbouring patch columns overlap. Arithmetic in float64,
-    stored as float32, like the official numba code.
+    Within a patch row the column order matters (splatted right-view writes of neighbouring patch columns
+    overlap); it is the official left-to-right order. Arithmetic in float64, stored as float32, like the
+    official numba code.
     """
-    channels, height, width = left.shape
-    per_pixel = values.shape[2] > 1
+    height, width = lj.shape
     side = 2 * half + 1
     beta = 1.0 - alpha
-    for j in range(channels):
+    d = np.int64(np.rint(dval))
+    d0 = np.int64(np.floor(dval))
+    d1 = np.int64(np.ceil(dval))
+    f = dval - d0
+    g = 1.0 - f
+    y_lo = max(y - half, 0)
+    y_hi = min(y + half, height - 1)
+    x_lo = max(x - half, 0)
+    x_hi = min(x + half, width - 1)
+    # the right column whose bounds decide the case; fix of the official bug: without splatting the official
+    # code checks x − floor(D) + dx but writes x − round(D) + dx (possibly column −1)
+    shift = d0 if splatting else d
+    for ly in range(y_lo, y_hi + 1):
+        base = (ly - y + half) * side - x + half
+        for lx in range(x_lo, x_hi + 1):
+            r = values[i, j, base + lx if per_pixel else 0]
+            main = lx - shift
+            inside = main >= 0 and main <= width - 1
+            if not inside or not occ:
+                # left pattern (also for a match outside the right image: known left-side occlusion)
+                lj[ly, lx] = r * alpha + lj[ly, lx] * beta
+                if not inside:
+                    continue
+                if splatting:
+                    old = np.float64(rj[ly, main])
+                    rj[ly, main] = (r * alpha + old * beta) * g + old * f
+                    c1 = lx - d1  # <= main <= W − 1
+                    if c1 >= 0:
+                        old = np.float64(rj[ly, c1])
+                        rj[ly, c1] = (r * alpha + old * beta) * f + old * g
+                else:
+                    rj[ly, main] = r * alpha + rj[ly, main] * beta
+            else:
+                # occluded: right unchanged, left takes the right-view content at the match
+                if splatting:
+                    r0 = np.float64(rj[ly, main])
+                    c1 = lx - d1
+                    # fix: the official code reads column x − ceil(D) + dx unchecked (can be −1)
+                    r1 = np.float64(rj[ly, c1]) if c1 >= 0 else r0
+                    match = r0 * g + r1 * f
+                else:
+                    match = np.float64(rj[ly, main])
+                lj[ly, lx] = match * alpha + lj[ly, lx] * beta
+
+
+@kernel
+def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
+    """Blend all hints into ``left``/``right`` (C, H, W) float32 in place; ``values`` (n, C, 1 or P²) float64.
+
+    The official loop is hint-major (hint, then channel); channels never interact, so one channel plane at a
+    time in hint order gives bit-identical results.
+    """
+    per_pixel = values.shape[2] > 1
+    for j in range(left.shape[0]):
         lj = left[j]
         rj = right[j]
         for i in range(xs.shape[0]):
-            x = np.int64(xs[i])
-            y = np.int64(ys[i])
-            dval = np.float64(ds[i])
-            d = np.int64(np.rint(dval))
-            d0 = np.int64(np.floor(dval))
-            d1 = np.int64(np.ceil(dval))
-            f = dval - d0
-            g = 1.0 - f
-            occ = occluded[i]
-            y_lo = max(y - half, 0)
-            y_hi = min(y + half, height - 1)
-            x_lo = max(x - half, 0)
-            x_hi = min(x + half, width - 1)
-            # the right column whose bounds decide the case; fix of the official bug: without splatting the
-            # official code checks x − floor(D) + dx but writes x − round(D) + dx (possibly column −1)
-            shift = d0 if splatting else d
-            for ly in range(y_lo, y_hi + 1):
-                lrow = lj[ly]
-                rrow = rj[ly]
-                base = (ly - y + half) * side - x + half
-                for lx in range(x_lo, x_hi + 1):
-                    r = values[i, j, base + lx if per_pixel else 0]
-                    main = lx - shift
-                    inside = main >= 0 and main <= width - 1
-                    if not inside or not occ:
-                        # left pattern (also for a match outside the right image: known left-side occlusion)
-                        lrow[lx] = r * alpha + lrow[lx] * beta
-                        if not inside:
-                            continue
-                        if splatting:
-                            old = np.float64(rrow[main])
-                            rrow[main] = (r * alpha + old * beta) * g + old * f
-                            c1 = lx - d1  # <= main <= W − 1
-                            if c1 >= 0:
-                                old = np.float64(rrow[c1])
-                                rrow[c1] = (r * alpha + old * beta) * f + old * g
-                        else:
-                            rrow[main] = r * alpha + rrow[main] * beta
-                    else:
-                        # occluded: right unchanged, left takes the right-view content at the match
-                        if splatting:
-                            r0 = np.float64(rrow[main])
-                            c1 = lx - d1
-                            # fix: the official code reads column x − ceil(D) + dx unchecked (can be −1)
-                            r1 = np.float64(rrow[c1]) if c1 >= 0 else r0
-                            match = r0 * g + r1 * f
-                        else:
-                            match = np.float64(rrow[main])
-                        lrow[lx] = match * alpha + lrow[lx] * beta
+            _blend_hint(lj, rj, i, j, np.int64(xs[i]), np.int64(ys[i]), np.float64(ds[i]), occluded[i], values,
+                        per_pixel, alpha, splatting, half)
+
+
+@kernel
+def _copy_row_block(src, dst, a, b):
+    for k in range(b - a):
+        dst[a + k] = src[a + k]
+
+
+@kernel
+def _vsh_copy_scan(left_in, right_in, left, right, xs, ys, ds, occluded, values, alpha, splatting, half, band):
+    """Copy the inputs into ``left``/``right`` and blend the hints, band of rows by band of rows.
+
+    Per channel, rows are copied just ahead of the hints whose centre row lies in the current band (``half``
+    rows of look-ahead cover their patches), so the blends hit rows that the copy has just brought into cache
+    instead of missing on 2 × C planes per hint. Same hint order per channel → identical results to copy-then-
+    :func:`_vsh_scan`. ``ys`` must be non-decreasing (row-major hints).
+    """
+    channels, height, width = left.shape
+    n = xs.shape[0]
+    per_pixel = values.shape[2] > 1
+    for j in range(channels):
+        lin = left_in[j].reshape(height * width)
+        rin = right_in[j].reshape(height * width)
+        lout = left[j].reshape(height * width)
+        rout = right[j].reshape(height * width)
+        lj = left[j]
+        rj = right[j]
+        copied = 0  # rows [0, copied) of this channel are in place
+        i = 0
+        r0 = 0
+        while r0 < height:
+            r1 = min(r0 + band, height)
+            need = min(r1 + half, height)
+            if need > copied:
+                _copy_row_block(lin, lout, copied * width, need * width)
+                _copy_row_block(rin, rout, copied * width, need * width)
+                copied = need
+            while i < n and ys[i] < r1:
+                _blend_hint(lj, rj, i, j, np.int64(xs[i]), np.int64(ys[i]), np.float64(ds[i]), occluded[i],
+                            values, per_pixel, alpha, splatting, half)
+                i += 1
+            r0 = r1
 
 
 # ---------------------------------------------------------------------------------------------- API
+_BAND_ROWS = 8  # rows copied per band in the fused copy + blend (a few tens of KiB per plane pair)
+
+
 def _as_chw(stack: np.ndarray, name: str) -> np.ndarray:
     arr = np.asarray(stack)
     if arr.ndim == 2:
@@ -279,31 +312,30 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         return (out[0][0], out[1][0]) if squeeze else out
     need_minmax = not config.fixed_range and config.value_range == "minmax"
     fast = all(a.dtype == np.float32 and a.flags.c_contiguous for a in (left_in, right_in))
-    if inplace:
-        if not fast:
-            raise VSHError("inplace=True needs C-contiguous float32 stacks")
-        left, right = left_in, right_in
-        if need_minmax:
-            keys = [_minmax_keys(a.reshape(-1).view(np.int32)) for a in (left, right)]
-    else:
-        left = OUTPUT_POOL.array(left_in.shape, np.float32)
-        right = OUTPUT_POOL.array(right_in.shape, np.float32)
-        if need_minmax and fast:
-            # one fused pass per stack: copy and min/max (memory-bound)
-            keys = [_copy_minmax_keys(src.reshape(-1).view(np.int32), dst.reshape(-1).view(np.int32))
-                    for src, dst in ((left_in, left), (right_in, right))]
-        else:
-            np.copyto(left, left_in, casting="unsafe")
-            np.copyto(right, right_in, casting="unsafe")
-            need_minmax = False
+    if inplace and not fast:
+        raise VSHError("inplace=True needs C-contiguous float32 stacks")
+    converted = not fast
+    if converted:  # private float32 copies already: blend into them
+        left_in = np.ascontiguousarray(left_in, dtype=np.float32)
+        right_in = np.ascontiguousarray(right_in, dtype=np.float32)
+    # the value range of the inputs, before any write
     if need_minmax:
+        keys = [_minmax_keys(a.reshape(-1).view(np.int32)) for a in (left_in, right_in)]
         s_lo = min(_key_to_float(keys[0][0]), _key_to_float(keys[1][0]))
         s_hi = max(_key_to_float(keys[0][1]), _key_to_float(keys[1][1]))
     else:
-        s_lo, s_hi = value_range(left, right, config)
-
+        s_lo, s_hi = value_range(left_in, right_in, config)
     xs, ys, ds = hint_points(disparity)
     n_pts = xs.shape[0]
+    fused_copy = not (inplace or converted) and n_pts > 0
+    if inplace or converted:
+        left, right = left_in, right_in
+    else:
+        left = OUTPUT_POOL.array(left_in.shape, np.float32)
+        right = OUTPUT_POOL.array(right_in.shape, np.float32)
+        if not fused_copy:
+            np.copyto(left, left_in)
+            np.copyto(right, right_in)
     if n_pts:
         if config.mask_occlusions:
             occluded = ~visible_hints(xs, ys, ds, height, width)
@@ -312,8 +344,12 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         area = config.patch_size * config.patch_size
         shape = (n_pts, channels, 1 if config.uniform_patch else area)
         values = rng.random(shape) * (s_hi - s_lo) + s_lo
-        _vsh_scan(left, right, xs, ys, ds, occluded, values, float(config.alpha), bool(config.splatting),
-                  (config.patch_size - 1) // 2)
+        half = (config.patch_size - 1) // 2
+        if not fused_copy:
+            _vsh_scan(left, right, xs, ys, ds, occluded, values, float(config.alpha), bool(config.splatting), half)
+        else:
+            _vsh_copy_scan(left_in, right_in, left, right, xs, ys, ds, occluded, values, float(config.alpha),
+                           bool(config.splatting), half, _BAND_ROWS)
     if squeeze:
         return left[0], right[0]
     return left, right
