@@ -123,36 +123,31 @@ def _accumulate(x, y, p, ts, width, record, seen, pixel):
     half = n // 2
     st6 = half + half // 2 + (half // 2) // 2  # start of w6 (halving rule)
     rec = record.view(np.int32)
-    for i in range(n):
-        k = np.int64(y[i]) * width + np.int64(x[i])
-        if seen[k] == 0:
-            seen[k] = 1
-            for c in range(RECORD_FLOATS):
-                record[k, c] = 0.0
-            rec[k, _LAST_OFF] = -1
-            rec[k, _LAST_ON] = -1
-            rec[k, _W1_LAST_OFF] = -1
-        q = np.int64(p[i])  # 0 OFF, 1 ON
-        rec[k, _LAST_OFF + q] = i
-        rec[k, _N_OFF + q] += 1
-        if i < third:
-            rec[k, _FLAGS] |= 1
-            if q == 0:
-                rec[k, _W1_LAST_OFF] = i
-        elif i < 2 * third:
-            if q == 0:
-                rec[k, _FLAGS] |= 2
-            else:
-                rec[k, _W2_N_ON] += 1
-                record[k, _W2_SUM_ON] += np.float64(ts[i])
-        elif i < 3 * third:
-            if q == 0:
-                v = np.float64(ts[i])
-                rec[k, _W3_N_OFF] += 1
-                record[k, _W3_SUM_OFF] += v
-                record[k, _W3_SQ_OFF] += v * v
-        if i >= st6:
-            rec[k, _W6_N_OFF + q] += 1
+    # One loop per region of the window (no region tests per event); the polarity-dependent updates are
+    # branch-free: multiplying a time by 1 or 0 and adding 0.0 leave the ordered sums exact.
+    for i in range(third):  # w1
+        k, q = _hit(x, y, p, i, width, record, rec, seen)
+        off = 1 - q
+        rec[k, _FLAGS] |= 1
+        rec[k, _W1_LAST_OFF] = i if off else rec[k, _W1_LAST_OFF]
+        _count_w6(rec, k, q, i, st6)
+    for i in range(third, 2 * third):  # w2
+        k, q = _hit(x, y, p, i, width, record, rec, seen)
+        rec[k, _FLAGS] |= 2 * (1 - q)
+        rec[k, _W2_N_ON] += q
+        record[k, _W2_SUM_ON] += np.float64(ts[i]) * np.float64(q)
+        _count_w6(rec, k, q, i, st6)
+    for i in range(2 * third, 3 * third):  # w3
+        k, q = _hit(x, y, p, i, width, record, rec, seen)
+        off = np.float64(1 - q)
+        v = np.float64(ts[i])
+        rec[k, _W3_N_OFF] += 1 - q
+        record[k, _W3_SUM_OFF] += v * off
+        record[k, _W3_SQ_OFF] += (v * v) * off
+        _count_w6(rec, k, q, i, st6)
+    for i in range(3 * third, n):  # the last n − 3m events belong to no third
+        k, q = _hit(x, y, p, i, width, record, rec, seen)
+        _count_w6(rec, k, q, i, st6)
     # Hit pixels in raster order, so the sweeps below stream through the records and the planes.
     m = 0
     for k in range(npix):
@@ -161,6 +156,29 @@ def _accumulate(x, y, p, ts, width, record, seen, pixel):
             pixel[m] = k
             m += 1
     return m
+
+
+@kernel
+def _hit(x, y, p, i, width, record, rec, seen):
+    """w0 updates of event ``i`` (last index and count of its polarity), clearing the record on first hit."""
+    k = np.int64(y[i]) * width + np.int64(x[i])
+    if seen[k] == 0:
+        seen[k] = 1
+        for c in range(RECORD_FLOATS):
+            record[k, c] = 0.0
+        rec[k, _LAST_OFF] = -1
+        rec[k, _LAST_ON] = -1
+        rec[k, _W1_LAST_OFF] = -1
+    q = np.int64(p[i])  # 0 OFF, 1 ON
+    rec[k, _LAST_OFF + q] = i
+    rec[k, _N_OFF + q] += 1
+    return k, q
+
+
+@kernel
+def _count_w6(rec, k, q, i, st6):
+    if i >= st6:
+        rec[k, _W6_N_OFF + q] += 1
 
 
 @kernel
