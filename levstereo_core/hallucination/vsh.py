@@ -76,8 +76,22 @@ class VSHConfig:
 
 # ---------------------------------------------------------------------------------------------- range
 # Min/max over float32 values via a monotone int32 key (k = b ^ ((b >> 31) & 0x7fffffff) orders the bit
-# patterns like the floats): integer min/max reductions vectorise, float ones do not in numba, so the range pass
-# runs at memory speed.
+# patterns like the floats): integer min/max reductions vectorise, float ones do not in numba, so the fused
+# copy + range pass runs at memcpy speed.
+@kernel
+def _copy_minmax_keys(src, dst):
+    """dst[:] = src[:] on int32 views of float32 data; returns the (min, max) keys of src (one pass)."""
+    lo = np.int32(0x7FFFFFFF)
+    hi = np.int32(-0x80000000)
+    for i in range(src.shape[0]):
+        b = src[i]
+        dst[i] = b
+        k = b ^ ((b >> np.int32(31)) & np.int32(0x7FFFFFFF))
+        lo = min(lo, k)
+        hi = max(hi, k)
+    return lo, hi
+
+
 @kernel
 def _minmax_keys(src):
     lo = np.int32(0x7FFFFFFF)
@@ -222,52 +236,7 @@ def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half)
                         per_pixel, alpha, splatting, half)
 
 
-@kernel
-def _copy_row_block(src, dst, a, b):
-    for k in range(b - a):
-        dst[a + k] = src[a + k]
-
-
-@kernel
-def _vsh_copy_scan(left_in, right_in, left, right, xs, ys, ds, occluded, values, alpha, splatting, half, band):
-    """Copy the inputs into ``left``/``right`` and blend the hints, band of rows by band of rows.
-
-    Per channel, rows are copied just ahead of the hints whose centre row lies in the current band (``half``
-    rows of look-ahead cover their patches), so the blends hit rows that the copy has just brought into cache
-    instead of missing on 2 × C planes per hint. Same hint order per channel → identical results to copy-then-
-    :func:`_vsh_scan`. ``ys`` must be non-decreasing (row-major hints).
-    """
-    channels, height, width = left.shape
-    n = xs.shape[0]
-    per_pixel = values.shape[2] > 1
-    for j in range(channels):
-        lin = left_in[j].reshape(height * width)
-        rin = right_in[j].reshape(height * width)
-        lout = left[j].reshape(height * width)
-        rout = right[j].reshape(height * width)
-        lj = left[j]
-        rj = right[j]
-        copied = 0  # rows [0, copied) of this channel are in place
-        i = 0
-        r0 = 0
-        while r0 < height:
-            r1 = min(r0 + band, height)
-            need = min(r1 + half, height)
-            if need > copied:
-                _copy_row_block(lin, lout, copied * width, need * width)
-                _copy_row_block(rin, rout, copied * width, need * width)
-                copied = need
-            while i < n and ys[i] < r1:
-                _blend_hint(lj, rj, i, j, np.int64(xs[i]), np.int64(ys[i]), np.float64(ds[i]), occluded[i],
-                            values, per_pixel, alpha, splatting, half)
-                i += 1
-            r0 = r1
-
-
 # ---------------------------------------------------------------------------------------------- API
-_BAND_ROWS = 8  # rows copied per band in the fused copy + blend (a few tens of KiB per plane pair)
-
-
 def _as_chw(stack: np.ndarray, name: str) -> np.ndarray:
     arr = np.asarray(stack)
     if arr.ndim == 2:
@@ -312,30 +281,36 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         return (out[0][0], out[1][0]) if squeeze else out
     need_minmax = not config.fixed_range and config.value_range == "minmax"
     fast = all(a.dtype == np.float32 and a.flags.c_contiguous for a in (left_in, right_in))
-    if inplace and not fast:
-        raise VSHError("inplace=True needs C-contiguous float32 stacks")
-    converted = not fast
-    if converted:  # private float32 copies already: blend into them
-        left_in = np.ascontiguousarray(left_in, dtype=np.float32)
-        right_in = np.ascontiguousarray(right_in, dtype=np.float32)
-    # the value range of the inputs, before any write
-    if need_minmax:
-        keys = [_minmax_keys(a.reshape(-1).view(np.int32)) for a in (left_in, right_in)]
+    keys = None
+    if inplace:
+        if not fast:
+            raise VSHError("inplace=True needs C-contiguous float32 stacks")
+        left, right = left_in, right_in
+        if need_minmax:
+            keys = [_minmax_keys(a.reshape(-1).view(np.int32)) for a in (left, right)]
+    elif fast:
+        left = OUTPUT_POOL.array(left_in.shape, np.float32)
+        right = OUTPUT_POOL.array(right_in.shape, np.float32)
+        if need_minmax:
+            # one fused pass per stack: copy and min/max (memory-bound; measured faster than a range pass
+            # followed by a copy interleaved with the blends)
+            keys = [_copy_minmax_keys(src.reshape(-1).view(np.int32), dst.reshape(-1).view(np.int32))
+                    for src, dst in ((left_in, left), (right_in, right))]
+        else:
+            np.copyto(left, left_in)
+            np.copyto(right, right_in)
+    else:
+        left = np.ascontiguousarray(left_in, dtype=np.float32)
+        right = np.ascontiguousarray(right_in, dtype=np.float32)
+        if left is left_in or right is right_in:  # no conversion happened: still copy (never write the inputs)
+            left, right = left.copy(), right.copy()
+    if keys is not None:
         s_lo = min(_key_to_float(keys[0][0]), _key_to_float(keys[1][0]))
         s_hi = max(_key_to_float(keys[0][1]), _key_to_float(keys[1][1]))
     else:
-        s_lo, s_hi = value_range(left_in, right_in, config)
+        s_lo, s_hi = value_range(left, right, config)
     xs, ys, ds = hint_points(disparity)
     n_pts = xs.shape[0]
-    fused_copy = not (inplace or converted) and n_pts > 0
-    if inplace or converted:
-        left, right = left_in, right_in
-    else:
-        left = OUTPUT_POOL.array(left_in.shape, np.float32)
-        right = OUTPUT_POOL.array(right_in.shape, np.float32)
-        if not fused_copy:
-            np.copyto(left, left_in)
-            np.copyto(right, right_in)
     if n_pts:
         if config.mask_occlusions:
             occluded = ~visible_hints(xs, ys, ds, height, width)
@@ -344,12 +319,8 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         area = config.patch_size * config.patch_size
         shape = (n_pts, channels, 1 if config.uniform_patch else area)
         values = rng.random(shape) * (s_hi - s_lo) + s_lo
-        half = (config.patch_size - 1) // 2
-        if not fused_copy:
-            _vsh_scan(left, right, xs, ys, ds, occluded, values, float(config.alpha), bool(config.splatting), half)
-        else:
-            _vsh_copy_scan(left_in, right_in, left, right, xs, ys, ds, occluded, values, float(config.alpha),
-                           bool(config.splatting), half, _BAND_ROWS)
+        _vsh_scan(left, right, xs, ys, ds, occluded, values, float(config.alpha), bool(config.splatting),
+                  (config.patch_size - 1) // 2)
     if squeeze:
         return left[0], right[0]
     return left, right
