@@ -224,16 +224,17 @@ def _blend_hint(lj, rj, i, j, x, y, dval, occ, values, per_pixel, alpha, splatti
 def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
     """Blend all hints into ``left``/``right`` (C, H, W) float32 in place; ``values`` (n, C, 1 or P²) float64.
 
-    The official loop is hint-major (hint, then channel); channels never interact, so one channel plane at a
-    time in hint order gives bit-identical results.
+    The official order: hints in the given (row-major) order, then channels (a channel-major sweep gives the
+    same bits — channels never interact — but measured slower).
     """
     per_pixel = values.shape[2] > 1
-    for j in range(left.shape[0]):
-        lj = left[j]
-        rj = right[j]
-        for i in range(xs.shape[0]):
-            _blend_hint(lj, rj, i, j, np.int64(xs[i]), np.int64(ys[i]), np.float64(ds[i]), occluded[i], values,
-                        per_pixel, alpha, splatting, half)
+    for i in range(xs.shape[0]):
+        x = np.int64(xs[i])
+        y = np.int64(ys[i])
+        dval = np.float64(ds[i])
+        occ = occluded[i]
+        for j in range(left.shape[0]):
+            _blend_hint(left[j], right[j], i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half)
 
 
 # ---------------------------------------------------------------------------------------------- API
