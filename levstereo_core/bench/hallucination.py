@@ -71,9 +71,9 @@ def run(quick: bool) -> list[BenchResult]:
     ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=BTHConfig(), rng=gen), repeat=repeat)
     results.append(BenchResult("BTH repeated B=12 K=2 3x3, merge included", ms, "ms", target=2.0,
                                note=f"{n_events}+{n_events} events, 3000 hints"))
-    serial = BTHConfig(parallel_merge=False)
-    ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=serial, rng=gen), repeat=repeat)
-    results.append(BenchResult("BTH repeated, both merges on one thread", ms, "ms", target=2.0,
+    two_threads = BTHConfig(parallel_merge=True)
+    ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=two_threads, rng=gen), repeat=repeat)
+    results.append(BenchResult("BTH repeated, parallel_merge (2 threads)", ms, "ms", target=2.0,
                                note=f"{n_events}+{n_events} events, 3000 hints"))
     ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=BTHConfig(mode="single"), rng=gen),
                       repeat=repeat)

@@ -37,8 +37,9 @@ Where we differ from the official code (intentionally, the paper's intent):
 Speed by design: hints are extracted once, occlusion is tested on the hint list, all fictitious events of all
 slots are generated in one numba pass directly into slot order (a counting sort: slot times are increasing),
 and each stream gets ONE O(N + M) merge made of 2B + 1 contiguous block copies (binary search per slot), the
-sortedness check fused into the timestamp copy. The two merges are independent and memory-bound, so for large
-streams the right one runs on a second core (the kernels release the GIL), and the output buffers are recycled
+sortedness check fused into the timestamp copy. The two merges are independent and memory-bound; with
+``parallel_merge`` the right one runs on a second thread (off by default: measured a marginal gain with a free
+core and a clear loss on an oversubscribed machine). The output buffers are recycled
 (``_pool``) so the merge does not pay a page fault per 4 KiB of output. There is no fused "stack from merged
 stream" path: the materialised merge is already memory-bandwidth bound, and a fused path would have to be
 written once per representation.
@@ -93,8 +94,8 @@ class BTHConfig:
     official_shift_ns: int = param(1000, "the official -1 us shift, in ns")
     count_mode: str = param("add", "add = fictitious events on top of the N real ones (official); keep_total = "
                             "drop as many of the oldest real events per stream", choices=("add", "keep_total"))
-    parallel_merge: bool = param(True, "merge the right stream on a second thread for large streams (same "
-                                 "result; helps when a core is free, not on an oversubscribed machine)")
+    parallel_merge: bool = param(False, "merge the right stream on a second thread for large streams (same "
+                                 "result; measured: marginal gain with a free core, a loss on a busy machine)")
 
     def __post_init__(self) -> None:
         if self.num_slots < 1:
