@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import os
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -345,8 +346,19 @@ def _unpack_hints(hints, t_z):
 
 
 _PARALLEL_MIN_EVENTS = 200_000
-_MERGE_THREAD = (concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="bth-merge")
-                 if (os.cpu_count() or 1) > 1 else None)
+_MERGE_THREAD: concurrent.futures.ThreadPoolExecutor | None = None
+_MERGE_THREAD_LOCK = threading.Lock()
+
+
+def _merge_thread() -> concurrent.futures.ThreadPoolExecutor | None:
+    """The helper thread of ``parallel_merge`` (created on first use; None on a single-core machine)."""
+    global _MERGE_THREAD
+    if (os.cpu_count() or 1) < 2:
+        return None
+    with _MERGE_THREAD_LOCK:
+        if _MERGE_THREAD is None:
+            _MERGE_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="bth-merge")
+    return _MERGE_THREAD
 
 
 def _merge_stream(real: Events, fake, slot_t, slot_off, drop: int, side: str) -> Events:
@@ -464,9 +476,10 @@ def bth(left: Events, right: Events, hints, *, t_z: int | None = None, config: B
 
     keep_total = config.count_mode == "keep_total"
     drop_l, drop_r = (m_l, m_r) if keep_total else (0, 0)
-    if config.parallel_merge and _MERGE_THREAD is not None and len(left) + len(right) >= _PARALLEL_MIN_EVENTS:
+    helper = _merge_thread() if config.parallel_merge and len(left) + len(right) >= _PARALLEL_MIN_EVENTS else None
+    if helper is not None:
         # the merges are memory-bound and independent: the right one runs on a second core (nogil kernel)
-        future = _MERGE_THREAD.submit(_merge_stream, right, fake_r, times, off_r, drop_r, "right")
+        future = helper.submit(_merge_stream, right, fake_r, times, off_r, drop_r, "right")
         out_left = _merge_stream(left, fake_l, times, off_l, drop_l, "left")
         out_right = future.result()
     else:
