@@ -372,3 +372,13 @@ def test_outputs_kept_by_the_caller_are_never_overwritten(rng):
     np.testing.assert_array_equal(kept[0].t, snapshot[2])
     np.testing.assert_array_equal(kept[1].x, snapshot[4])
     assert not np.shares_memory(kept[0].t, again[0].t)
+
+
+def test_parallel_merge_gives_the_same_streams(rng):
+    n = 120_000  # above the two-thread threshold together (2 × 120 000 ≥ 200 000)
+    left, right = _stream(rng, n, 0, 10_000_000), _stream(rng, n, 0, 10_000_000)
+    hints = np.zeros((H, W), np.float32)
+    hints[5:35:3, 25:60:3] = 6.0
+    a = bth(left, right, hints, t_z=0, config=BTHConfig(parallel_merge=True), rng=np.random.default_rng(1))
+    b = bth(left, right, hints, t_z=0, rng=np.random.default_rng(1))
+    assert a[0].equals(b[0]) and a[1].equals(b[1])
