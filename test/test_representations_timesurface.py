@@ -9,6 +9,7 @@ import pytest
 
 from levstereo_core import representations as reps
 from levstereo_core.events import Events
+from levstereo_core.representations import timesurface
 
 EXP = np.frompyfunc(math.exp, 1, 1)  # libm exp, as numba (and the official numba kernel) uses
 TAU = 50_000
@@ -27,10 +28,12 @@ def random_window(rng, n, height, width, span_us) -> Events:
 def reference_time_surface(ev, height, width, instants=6, tau=TAU, normalize=True):
     """``TimeSurfaceEventStacking.stack_data`` + ``to_timesurface_numpy`` step by step (µs, float64)."""
     p = ((2 * ev.p.astype(np.int8) - 1 + 1) / 2).astype(np.int8)
-    t = (ev.t - ev.t[0]) // 1000
+    t = (ev.t - ev.t[0]) / 1000.0  # µs (the official relative int64 µs for microsecond data)
+    rel_ns = ev.t - ev.t[0]
     with warnings.catch_warnings(), np.errstate(invalid="ignore"):
         warnings.simplefilter("ignore")
-        t_norm = (t - t.min()) / (t.max() - t.min()) * instants  # NaN for a zero-length window, as official
+        # unit-free, from ns (equal to the official µs ratio for microsecond data); NaN for zero length
+        t_norm = rel_ns / (rel_ns.max() - rel_ns.min()) * instants
     indices = np.searchsorted(t_norm, np.arange(instants) + 1)
     memory = np.zeros((2, height, width)) - (tau * 3 + 1)
     surfaces = np.zeros((instants, 2, height, width))
@@ -141,3 +144,17 @@ def test_instants_and_tau_parameters(rng):
 def test_every_pixel_hit_uses_exact_ranges(rng):
     ev = random_window(rng, 5000, 2, 2, 60_000)
     assert np.array_equal(reps.build("timesurface", ev, 2, 2), reference_time_surface(ev, 2, 2))
+
+
+def test_mixed_microsecond_and_nanosecond_times(rng):
+    # Mostly whole microseconds (the age table is used) with some events off the grid (computed directly).
+    ev = random_window(rng, 5000, 4, 5, 20_000)
+    t = ev.t.copy()
+    off_grid = rng.random(len(t)) < 0.1
+    off_grid[:100] = False  # the sample that decides on the table is whole µs
+    t[off_grid] += 7
+    ev = Events(x=ev.x, y=ev.y, t=np.sort(t), p=ev.p)
+    assert timesurface.is_us_aligned(ev.t[:64], ev.t[0]) and not timesurface.is_us_aligned(ev.t, ev.t[0])
+    for normalize in (True, False):
+        got = reps.build("timesurface", ev, 4, 5, normalize=normalize)
+        assert np.array_equal(got, reference_time_surface(ev, 4, 5, normalize=normalize))

@@ -94,21 +94,30 @@ def _slice_ranges(p, t, emit_at, emitted, npix, tau, never_hit_us):
     t0 = t[0]
     instants = emit_at.shape[0]
     ranges = np.zeros((2, instants, 2), np.float64)
-    newest = np.full(2, np.iinfo(np.int64).min, np.int64)
-    count = np.zeros(2, np.int64)
+    newest = np.empty(2, np.int64)
     exact = True
+    on_count = 0
     i = 0
     for j in range(emitted):
         end = emit_at[j]
-        while i <= end:
-            q = np.int64(p[i])
-            newest[q] = t[i]
-            count[q] += 1
-            i += 1
+        for e in range(i, end + 1):  # ON events so far (a plain sum: vectorised)
+            on_count += np.int64(p[e])
+        i = end + 1
+        # Newest event of each polarity up to `end`: a short backward scan.
+        newest[:] = np.iinfo(np.int64).min
+        found = 0
+        for e in range(end, -1, -1):
+            q = np.int64(p[e])
+            if newest[q] == np.iinfo(np.int64).min:
+                newest[q] = t[e]
+                found += 1
+                if found == 2:
+                    break
         now_us = np.float64(t[end] - t0) / 1000.0
         never = np.exp((never_hit_us - now_us) / tau)
         for q in range(2):
-            if count[q] >= npix:
+            count = on_count if q == 1 else end + 1 - on_count
+            if count >= npix:
                 exact = False
             ranges[q, j, 0] = never
             ranges[q, j, 1] = _surface_value(newest[q], t0, now_us, tau, never_hit_us)
@@ -187,13 +196,15 @@ def _write_surfaces(x, y, p, t, emit_at, emitted, width, tau, never_hit_us, low,
             i += 1
         now = t[end]
         now_us = np.float64(now - t0) / 1000.0
+        # The table holds exactly the direct value when both times are whole µs after t0.
+        now_whole = use_table and (now - t0) % 1000 == 0
         for q in range(2):
             plane = out[j, q]
             never = np.exp((never_hit_us - now_us) / tau)
             plane[:] = _scaled(never, low[q], span[q], normalize)
             for h in range(hits[q]):
                 m = hit_time[q, h]
-                if use_table:
+                if now_whole and (m - t0) % 1000 == 0:
                     v = table[q, (now - m) // 1000]
                 else:
                     v = _scaled(_surface_value(m, t0, now_us, tau, never_hit_us), low[q], span[q], normalize)
@@ -225,9 +236,9 @@ def to_time_surface(events: Events, height: int, width: int, config: TimeSurface
         top = np.maximum(top, 0.0)
     span = top - low
     last_age_us = (int(t[emit_at[emitted - 1]]) - window.t0) // 1000
-    use_table = bool(
-        is_us_aligned(t, window.t0) and last_age_us + 1 <= min(LUT_CAP, 6 * window.n)
-    )
+    # Age table when it is smaller than the work it saves and the data look like whole microseconds
+    # (a sample decides; every lookup still checks, so mixed data stay exact).
+    use_table = bool(last_age_us + 1 <= min(LUT_CAP, 6 * window.n) and is_us_aligned(t[:64], window.t0))
     hit_capacity = min(npix, window.n)
     slot = np.zeros(2 * npix, np.int32)
     hit_pixel = np.empty((2, hit_capacity), np.int64)
