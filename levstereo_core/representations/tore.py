@@ -13,8 +13,15 @@ The ages and both constants are in **microseconds**: the kernel converts explici
 Exactness: the official code stores the ages in a float32 array, adds 1, takes a float32 ``np.log``,
 subtracts ``float32(ln 151)`` and normalises in float32. numpy's float32 log is a platform-dependent SIMD
 routine, so the kernel takes the log in float64 and rounds it to float32 (the correctly rounded value, which
-numpy's routine matches to ≤ 1 ulp); every other step is the official float32 arithmetic. The queue is filled
-in one backward pass over the events (the ``depth`` most recent per pixel and polarity, no re-scanning).
+numpy's routine matches to ≤ 1 ulp); every other step is the official float32 arithmetic.
+
+Algorithm: the queues are filled in one backward pass over the events (the first ``depth`` events met per
+pixel and polarity are its most recent ones; nothing is re-scanned or shifted). In the common case every
+group still has an empty slot somewhere, so its range is known before the pass (maximum = the empty value,
+minimum = the value of the group's newest event, the scaling being monotone in the age) and the pass writes
+final values into planes pre-filled with the empty value. Otherwise raw values are written first and scaled
+afterwards. For microsecond data the value of every whole-µs age comes from a per-call table, so the log is
+taken once per distinct age instead of once per queued event.
 A group with zero range — no events of that polarity (the official code divides 0/0) — is all ones, as in the
 official empty stack. The empty window gives ones (normalised) or ``float32(E)`` (not normalised), as the
 official ``make_empty_stack``.
