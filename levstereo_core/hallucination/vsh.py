@@ -165,14 +165,14 @@ def value_range(left_stack: np.ndarray, right_stack: np.ndarray, config: VSHConf
 
 # ---------------------------------------------------------------------------------------------- kernel
 @kernel_with(inline="always")  # inlined into the loops below: one call per hint and channel would dominate
-def _blend_hint(lj, rj, i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half):
-    """Blend hint ``i`` into channel ``j`` (planes ``lj``, ``rj``: (H, W) float32).
+def _blend_hint(left, right, i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half):
+    """Blend hint ``i`` into channel ``j`` of ``left``/``right`` ((C, H, W) float32; indexed directly, no views).
 
     Within a patch row the column order matters (splatted right-view writes of neighbouring patch columns
     overlap); it is the official left-to-right order. Arithmetic in float64, stored as float32, like the
     official numba code.
     """
-    height, width = lj.shape
+    height, width = left.shape[1], left.shape[2]
     side = 2 * half + 1
     beta = 1.0 - alpha
     d = np.int64(np.rint(dval))
@@ -195,29 +195,29 @@ def _blend_hint(lj, rj, i, j, x, y, dval, occ, values, per_pixel, alpha, splatti
             inside = main >= 0 and main <= width - 1
             if not inside or not occ:
                 # left pattern (also for a match outside the right image: known left-side occlusion)
-                lj[ly, lx] = r * alpha + lj[ly, lx] * beta
+                left[j, ly, lx] = r * alpha + left[j, ly, lx] * beta
                 if not inside:
                     continue
                 if splatting:
-                    old = np.float64(rj[ly, main])
-                    rj[ly, main] = (r * alpha + old * beta) * g + old * f
+                    old = np.float64(right[j, ly, main])
+                    right[j, ly, main] = (r * alpha + old * beta) * g + old * f
                     c1 = lx - d1  # <= main <= W − 1
                     if c1 >= 0:
-                        old = np.float64(rj[ly, c1])
-                        rj[ly, c1] = (r * alpha + old * beta) * f + old * g
+                        old = np.float64(right[j, ly, c1])
+                        right[j, ly, c1] = (r * alpha + old * beta) * f + old * g
                 else:
-                    rj[ly, main] = r * alpha + rj[ly, main] * beta
+                    right[j, ly, main] = r * alpha + right[j, ly, main] * beta
             else:
                 # occluded: right unchanged, left takes the right-view content at the match
                 if splatting:
-                    r0 = np.float64(rj[ly, main])
+                    r0 = np.float64(right[j, ly, main])
                     c1 = lx - d1
                     # fix: the official code reads column x − ceil(D) + dx unchecked (can be −1)
-                    r1 = np.float64(rj[ly, c1]) if c1 >= 0 else r0
+                    r1 = np.float64(right[j, ly, c1]) if c1 >= 0 else r0
                     match = r0 * g + r1 * f
                 else:
-                    match = np.float64(rj[ly, main])
-                lj[ly, lx] = match * alpha + lj[ly, lx] * beta
+                    match = np.float64(right[j, ly, main])
+                left[j, ly, lx] = match * alpha + left[j, ly, lx] * beta
 
 
 @kernel
@@ -234,7 +234,7 @@ def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half)
         dval = np.float64(ds[i])
         occ = occluded[i]
         for j in range(left.shape[0]):
-            _blend_hint(left[j], right[j], i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half)
+            _blend_hint(left, right, i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half)
 
 
 # ---------------------------------------------------------------------------------------------- API
