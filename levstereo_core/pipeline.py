@@ -196,8 +196,9 @@ class FusionPipeline:
         right_stack = self.build_stack(right)
         t2 = time.perf_counter()
         if method in STACK_METHODS:
+            # the stacks were built for this request alone: hallucinate in place, no copies
             left_stack, right_stack = hallucination.vsh(left_stack, right_stack, hints.disparity,
-                                                        config=self.vsh_config, rng=self._rng)
+                                                        config=self.vsh_config, rng=self._rng, inplace=True)
         t3 = time.perf_counter()
         if not getattr(self.backbone, "has_concentration_net", False):
             left_stack = self.finish_stack(left_stack)
