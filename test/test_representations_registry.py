@@ -131,3 +131,39 @@ def test_single_event_is_finite_and_local(name):
     # Only the event pixel differs from the value at a far pixel, except for TORE / time surface where the
     # whole image carries "no event" values; the event pixel always differs somewhere.
     assert np.any(stack[:, 3, 5] != stack[:, 0, 0])
+
+
+def test_zeroed_scratch_is_cleared_after_an_error():
+    from levstereo_core.representations._common import zeroed_scratch
+
+    with zeroed_scratch("test.flags", 10, np.uint8) as buf:
+        assert not buf.any()
+    with pytest.raises(RuntimeError):
+        with zeroed_scratch("test.flags", 10, np.uint8) as buf:
+            buf[3] = 7  # a kernel that failed half-way
+            raise RuntimeError("boom")
+    with zeroed_scratch("test.flags", 4, np.uint8) as small:
+        assert not small.any()
+        small[1] = 1  # violates the contract on purpose: only a failure triggers the clearing
+    with zeroed_scratch("test.flags", 20, np.uint8) as bigger:  # a bigger request gets a fresh, zeroed buffer
+        assert not bigger.any()
+
+
+def test_concurrent_builds_do_not_share_scratch(rng):
+    import threading
+
+    windows = [random_window(rng, 3000) for _ in range(4)]
+    expected = {(name, i): reps.build(name, ev, H, W) for name in ("ergo12", "tore") for i, ev in enumerate(windows)}
+    results = {}
+
+    def work(i):
+        for _ in range(3):
+            for name in ("ergo12", "tore"):
+                results[(name, i)] = reps.build(name, windows[i], H, W)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert all(np.array_equal(results[key], expected[key]) for key in expected)
