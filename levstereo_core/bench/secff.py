@@ -5,6 +5,8 @@ GPU is present. ``quick`` measures fewer repetitions.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import torch
 
@@ -22,13 +24,21 @@ def _stacks(in_channels: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return left, np.roll(left, -12, axis=2)
 
 
-def _measure(device: str, representation: str, repeat: int, warmup: int) -> BenchResult:
-    backbone = create(representation=representation, device=device)
-    left, right = _stacks(backbone.in_channels)
-    ms = time_call_ms(lambda: backbone.predict(left, right), repeat=repeat, warmup=warmup)
-    threads = torch.get_num_threads()
+def _measure(device: str, representation: str, repeat: int, warmup: int, num_threads: int = 0) -> BenchResult:
+    before = torch.get_num_threads()
+    backbone = create(representation=representation, device=device, num_threads=num_threads)
+    try:
+        left, right = _stacks(backbone.in_channels)
+        ms = time_call_ms(lambda: backbone.predict(left, right), repeat=repeat, warmup=warmup)
+        threads = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
     note = f"{representation}, untrained, padded 480x648"
-    note += f", {threads} torch threads" if device == "cpu" else f", {torch.cuda.get_device_name(0)}"
+    if device == "cpu":
+        # the machine is shared: the load average tells how much of the CPU this run actually had
+        note += f", {threads} torch thread{'s' if threads > 1 else ''}, load avg {os.getloadavg()[0]:.1f}"
+    else:
+        note += f", {torch.cuda.get_device_name(0)}"
     return BenchResult(name=f"secff predict 480x640 ({device})", value=ms, unit="ms", note=note)
 
 
@@ -36,6 +46,7 @@ def run(quick: bool) -> list[BenchResult]:
     repeat, warmup = (2, 1) if quick else (5, 1)
     results = [_measure("cpu", "mdes", repeat, warmup)]
     if not quick:
+        results.append(_measure("cpu", "mdes", repeat, warmup, num_threads=1))
         results.append(_measure("cpu", "concentration", repeat, warmup))
     if torch.cuda.is_available():
         results.append(_measure("cuda", "mdes", 5 if quick else 20, 2))
