@@ -220,6 +220,25 @@ def prepared_seed(data: TrainingFrames) -> int:
     return sample_seed(data.config.seed, 0, 0, 1)
 
 
+def test_dsec_sequence_frames_in_worker_processes(tmp_path):
+    # DSEC folders are read lazily; each loader worker reopens the HDF5 files (handles are not fork-safe)
+    from levstereo_core.datasets.fixtures import make_dsec_sequence
+    from levstereo_core.evaluation.sources import open_source
+
+    make_dsec_sequence(tmp_path, num_frames=6, num_events=6000)
+    seq = open_source(tmp_path / "train" / "zurich_city_00_a")
+    data = TrainingFrames([seq], tiny(fusion="bth", num_events=500))
+    assert [r.index for r in data.refs] == [int(i) for i in seq.sequence.frame_indices(num_events=500)]
+    assert len(data) >= 2
+    in_process = collate([data[0], data[1]])
+    loader = torch.utils.data.DataLoader(data, batch_size=2, num_workers=2, collate_fn=collate)
+    from_workers = next(iter(loader))
+    assert from_workers["left"].shape == (2, 12, 24, 48)
+    for key in ("left", "right", "gt", "hallucinated"):
+        assert torch.equal(in_process[key], from_workers[key]), key
+    assert int(from_workers["hallucinated"].min()) > 0
+
+
 def test_concentration_trains_its_own_net(source, tmp_path):
     config = tiny(representation="concentration", max_steps_per_epoch=1)
     trainer = Trainer(config, [source], tmp_path, frame_range=(0, 4), log=None)
@@ -313,6 +332,12 @@ def test_resume_continues_exactly_where_it_stopped(source, tmp_path):
         other.resume(tmp_path / "b" / "last.pth")
     with pytest.raises(CheckpointError, match="no training state"):
         other.resume(tmp_path / "b" / "final.pth")
+    # a new run (here with the Concat branch) may start from trained weights; its LiDAR branch starts fresh
+    tuned = Trainer(tiny(fusion="concat", init_checkpoint=str(tmp_path / "b" / "final.pth")), [source],
+                    tmp_path / "d", frame_range=(0, 8), log=None)
+    weights = tuned.network.state_dict()
+    assert any(k.startswith("stereo_matching_net.feature_disp_pre.") for k in weights)
+    assert all(torch.equal(weights[k], v) for k, v in b.items())
 
 
 def test_errors_name_the_problem(source, tmp_path):
