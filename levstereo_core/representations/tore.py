@@ -12,8 +12,9 @@ The ages and both constants are in **microseconds**: the kernel converts explici
 
 Exactness: the official code stores the ages in a float32 array, adds 1, takes a float32 ``np.log``,
 subtracts ``float32(ln 151)`` and normalises in float32. numpy's float32 log is a platform-dependent SIMD
-routine, so the kernel takes the log in float64 and rounds it to float32 (the correctly rounded value, which
-numpy's routine matches to ≤ 1 ulp); every other step is the official float32 arithmetic.
+routine, so the kernel takes the log in float64 and rounds it to float32 (in effect the correctly rounded
+value; numpy's routine can differ from it in the last bits, depending on the CPU); every other step is the
+official float32 arithmetic.
 
 Algorithm: the queues are filled in one backward pass over the events (the first ``depth`` events met per
 pixel and polarity are its most recent ones; nothing is re-scanned or shifted). In the common case every
