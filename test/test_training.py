@@ -17,7 +17,7 @@ import torch
 from levstereo_core.backbones import load_checkpoint, make_backbone
 from levstereo_core.backbones.checkpoint import CheckpointError
 from levstereo_core.config import ConfigError
-from levstereo_core.pipeline import FusionConfig, FusionPipeline
+from levstereo_core.pipeline import FusionPipeline
 from levstereo_core.training.config import TrainConfig
 from levstereo_core.training.dataset import (
     TrainingDataError,
@@ -361,7 +361,7 @@ def test_cli_trains_resumes_and_reports_errors(bag, tmp_path, capsys):
     assert saved["fusion"] == "vsh" and saved["crop_height"] == 24 and saved["epochs"] == 1
     # resume takes the stored settings; only --epochs changes
     assert main(["train", str(bag), "--out", str(out), "--frames", "0:6", "--resume", "--epochs", "2",
-                 "--no-progress", "--val", str(bag), "--val-frames", "12:13"]) == 0
+                 "--no-progress"]) == 0
     ckpt = load_checkpoint(out / "last.pth")
     assert ckpt.epoch == 2 and ckpt.levstereo["training"]["fusion"] == "vsh"
     table = capsys.readouterr().out
