@@ -345,62 +345,78 @@ def apply_cost_penalty(cost, ys, xs, penalty):
 
 # ----------------------------------------------------------------------------------------------- selection
 @kernel
-def _right_winners(row, d_offset, best, arg):
-    """Right-view winner of one row: ``arg[W−1−xr] = argmin_k row[xr + d_offset + k, k]`` (smallest k on ties).
-
-    Indexed mirrored (``W−1−xr``) so that for a fixed left pixel x the candidates k touch one contiguous run.
-    """
-    W, D = row.shape
-    for j in range(W):
-        best[j] = 0xFFFF
-        arg[j] = 0
-    for x in range(W):
-        base = np.uint64(W - 1 - x + d_offset)
-        n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
-        for d in range(n_in):
-            v = row[x, d]
-            j = base + d
-            b = best[j]
-            better = v < b
-            best[j] = v if better else b
-            arg[j] = np.uint16(d) if better else arg[j]
+def _reset_winners(best_right, arg_right):
+    for j in range(best_right.shape[0]):
+        best_right[j] = 0xFFFF
+        arg_right[j] = 0
 
 
 @kernel
-def _select_row(row, valid, d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_right, arg_right, out):
-    """Winner-takes-all of one row (W, D) uint16 into out (W,) float32 (0 = invalid); see :func:`select_disparity`."""
+def _row_winners(row, d_offset, best_left, best_right, arg_right):
+    """Minima of one aggregated row (W, D) uint16: ``best_left[x] = min_k row[x, k]`` and the right-view winner
+    ``arg_right[W−1−xr] = argmin_k row[xr + d_offset + k, k]`` (smallest k on ties, ``best_right`` its cost).
+
+    The right view is indexed mirrored (``W−1−xr``) so that for a fixed left pixel x the candidates k touch one
+    contiguous run. (The aggregation computes the same minima on the fly while it writes a completed row.)
+    """
     W, D = row.shape
-    keep = (100.0 - uniqueness) / 100.0
+    _reset_winners(best_right, arg_right)
+    for x in range(W):
+        base = np.uint64(W - 1 - x + d_offset)
+        n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
+        m = np.uint16(0xFFFF)
+        for d in range(D):
+            m = min(m, row[x, d])
+        best_left[x] = m
+        for d in range(n_in):
+            v = row[x, d]
+            j = base + d
+            b = best_right[j]
+            better = v < b
+            best_right[j] = v if better else b
+            arg_right[j] = np.uint16(d) if better else arg_right[j]
+
+
+@kernel
+def _select_row(row, best_left, valid, d_offset, d_full, uniqueness, lr_tolerance, subpixel, arg_right, out):
+    """Winner-takes-all of one row (W, D) uint16 into out (W,) float32 (0 = invalid), given the row's minima
+    (:func:`_row_winners`); see :func:`select_disparity`.
+
+    Per pixel: the winner (first candidate at the minimum) and the first and last candidates that fail the
+    uniqueness margin (``cost · (100 − u)/100 < best``): the match is unique iff those all lie within one
+    candidate of the winner.
+    """
+    W, D = row.shape
+    ratio = 100.0 / (100.0 - uniqueness)
     open_low = d_offset > 0  # the candidate range was cut: a winner on a cut edge may be a minimum outside it
     open_high = d_offset + D < d_full
-    if lr_tolerance >= 0:
-        _right_winners(row, d_offset, best_right, arg_right)
     for x in range(W):
         out[x] = 0.0
         mode = valid[x]
         if mode == 0:
             continue
         checked = mode == 1  # 2: a hinted pixel, whose hint is the evidence (no uniqueness / left–right test)
-        best = np.uint16(0xFFFF)
-        for d in range(D):
-            best = min(best, row[x, d])
-        first = np.uint16(0xFFFF)  # smallest d reaching the minimum (a vectorisable masked min)
+        best = best_left[x]
+        # r · (100 − u)/100 < best  ⇔  r < best · 100/(100 − u)  ⇔  r < ceil(best · 100/(100 − u)) (r integer)
+        thr = np.uint16(min(np.ceil(np.float64(best) * ratio), 65535.0))
+        # three separate masked reductions: LLVM vectorises each, but not the three in one loop
+        first = np.uint16(0xFFFF)
         for d in range(D):
             first = min(first, np.uint16(d) if row[x, d] == best else np.uint16(0xFFFF))
+        q_lo = np.uint16(0xFFFF)
+        q_hi = np.uint16(0)
+        if uniqueness > 0 and checked:
+            for d in range(D):
+                q_lo = min(q_lo, np.uint16(d) if row[x, d] < thr else np.uint16(0xFFFF))
+            for d in range(D):
+                q_hi = max(q_hi, np.uint16(d) if row[x, d] < thr else np.uint16(0))
         bd = np.int64(first)
         if d_offset + bd > x:  # the right pixel would lie outside the image
             continue
         if (bd == 0 and open_low) or (bd == D - 1 and open_high):
             continue
-        if uniqueness > 0 and checked:
-            second = np.uint16(0xFFFF)
-            lo = bd - 1
-            hi = bd + 1
-            for d in range(D):
-                v = row[x, d] if (d < lo or d > hi) else np.uint16(0xFFFF)
-                second = min(second, v)
-            if second != 0xFFFF and np.float64(second) * keep < np.float64(best):
-                continue
+        if uniqueness > 0 and checked and best > 0 and (np.int64(q_lo) < bd - 1 or np.int64(q_hi) > bd + 1):
+            continue
         disp = np.float64(d_offset + bd)
         if subpixel and 0 < bd < D - 1:
             cm = np.float64(row[x, bd - 1])
@@ -444,9 +460,11 @@ def select_disparity(total, valid_mask, d_offset, d_full, uniqueness, lr_toleran
     """
     H, W, D = total.shape
     for y in numba.prange(H):
+        best_left = np.empty(W, np.uint16)
         best_right = np.empty(W, np.uint16)
         arg_right = np.empty(W, np.uint16)
-        _select_row(total[y], valid_mask[y], d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_right,
+        _row_winners(total[y], d_offset, best_left, best_right, arg_right)
+        _select_row(total[y], best_left, valid_mask[y], d_offset, d_full, uniqueness, lr_tolerance, subpixel,
                     arg_right, out[y])
 
 
@@ -454,7 +472,8 @@ def select_disparity(total, valid_mask, d_offset, d_full, uniqueness, lr_toleran
 class SweepState:
     """Path buffers of one sweep (uint16), kept between its two halves.
 
-    ``vert[x]`` holds the vertical path at column x; the diagonal paths are stored in place by diagonal
+    ``vert[p, x]`` holds the vertical path at column x (8 paths: p = 0 in place; 4 paths: double-buffered by
+    row parity, with ``mins[p]`` its minima); the diagonal paths are stored in place by diagonal
     (``diag_a[(x − y) mod (W+1)]``, ``diag_b[(x + y) mod (W+1)]``), so a pixel reads its predecessor from
     the slot it then overwrites, and the whole state stays small enough for the L2 cache. Vectors carry a
     sentinel before the first and after the last candidate. Storage is allocated for ``max_candidates`` and
@@ -464,12 +483,13 @@ class SweepState:
     def __init__(self, width: int, max_candidates: int):
         W, D = width, max_candidates
         self.width = W
-        self._vert = np.empty(W * (D + 2), np.uint16)
+        self._vert = np.empty(2 * W * (D + 2), np.uint16)
         self._diag_a = np.empty((W + 1) * (D + 2), np.uint16)
         self._diag_b = np.empty((W + 1) * (D + 2), np.uint16)
         self._scratch = np.empty(6 * (D + 2), np.uint16)  # horizontal ping-pong, new vert / diag_a / diag_b, sum
         self._row = np.empty(W * D, np.uint16)  # the completed aggregated row (second half)
         self.mins = np.empty((3, W + 1), np.uint16)
+        self.best_left = np.empty(W, np.uint16)
         self.best_right = np.empty(W, np.uint16)
         self.arg_right = np.empty(W, np.uint16)
         self.shaped(D)
@@ -477,7 +497,7 @@ class SweepState:
     def shaped(self, num_candidates: int) -> "SweepState":
         """Set the candidate count (≤ the allocated one) and reset every path to 'fresh'."""
         W, D = self.width, int(num_candidates)
-        self.vert = self._vert[:W * (D + 2)].reshape(W, D + 2)
+        self.vert = self._vert[:2 * W * (D + 2)].reshape(2, W, D + 2)
         self.diag_a = self._diag_a[:(W + 1) * (D + 2)].reshape(W + 1, D + 2)
         self.diag_b = self._diag_b[:(W + 1) * (D + 2)].reshape(W + 1, D + 2)
         self.scratch = self._scratch[:6 * (D + 2)].reshape(6, D + 2)
@@ -488,8 +508,8 @@ class SweepState:
     def reset(self) -> None:
         for buf in (self.vert, self.diag_a, self.diag_b, self.scratch):
             buf[...] = 0
-            buf[:, 0] = SENTINEL
-            buf[:, -1] = SENTINEL
+            buf[..., 0] = SENTINEL
+            buf[..., -1] = SENTINEL
         self.mins[...] = 0
 
 
@@ -500,18 +520,13 @@ def _fresh(vec):
 
 
 @kernel
-def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, p1_, p2_,
-                vert, diag_a, diag_b, mins, scratch, row, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
-                subpixel, best_right, arg_right, out):
-    """Aggregate ``n_rows`` rows from ``y_first`` downwards (forward sweep) or upwards (``backward``).
+def _sweep_rows_8(cost, total, y_first, n_rows, backward, second_half, p1_, p2_,
+                  vert, diag_a, diag_b, mins, scratch, row, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
+                  subpixel, best_left, best_right, arg_right, out):
+    """8-path version of :func:`_sweep_rows`: horizontal, vertical and the two diagonals of the sweep side.
 
-    Forward sweep paths: left→right, top→bottom and the diagonals from (y−1, x−1) and (y−1, x+1); the backward
-    sweep has the mirrored four. First half (``second_half`` False): write the path sum into ``total``. Second
-    half: add ``total`` (the other sweep's paths) and select the disparity of each completed row into ``out``.
-
-    ``scratch`` rows: 0/1 horizontal path ping-pong, 2/3/4 new vertical/diagonal vectors, 5 the path sum.
-    Everything is indexed directly (no per-pixel array views: their reference counting would cost more than
-    the arithmetic).
+    The diagonals live in place by diagonal slot (see :class:`SweepState`), so the new vectors are staged in
+    ``scratch`` rows 2–4 and copied back; row 5 holds the path sum.
     """
     H, W, D = cost.shape
     M = W + 1
@@ -525,91 +540,187 @@ def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, 
         for d in range(1, D + 1):
             scratch[0, d] = 0
         m_h = np.uint16(0)
-        if diagonals:
-            sa = ((W - 1 if backward else 0) - y) % M
-            sb = ((0 if backward else W - 1) + y) % M
-            for d in range(1, D + 1):
-                diag_a[sa, d] = 0
-                diag_b[sb, d] = 0
-            mins[1, sa] = 0
-            mins[2, sb] = 0
+        if second_half:
+            _reset_winners(best_right, arg_right)
+        sa = ((W - 1 if backward else 0) - y) % M
+        sb = ((0 if backward else W - 1) + y) % M
+        for d in range(1, D + 1):
+            diag_a[sa, d] = 0
+            diag_b[sb, d] = 0
+        mins[1, sa] = 0
+        mins[2, sb] = 0
         for i in range(W):
             x = W - 1 - i if backward else i
             hq = 1 - hp
             m_v = mins[0, x]
+            sa = (x - y) % M
+            sb = (x + y) % M
+            m_a = mins[1, sa]
+            m_b = mins[2, sb]
             mh2 = np.uint16(m_h + p2)
             mv2 = np.uint16(m_v + p2)
+            ma2 = np.uint16(m_a + p2)
+            mb2 = np.uint16(m_b + p2)
             n_h = np.uint16(0xFFFF)
             n_v = np.uint16(0xFFFF)
-            if diagonals:
-                sa = (x - y) % M
-                sb = (x + y) % M
-                m_a = mins[1, sa]
-                m_b = mins[2, sb]
-                ma2 = np.uint16(m_a + p2)
-                mb2 = np.uint16(m_b + p2)
-                n_a = np.uint16(0xFFFF)
-                n_b = np.uint16(0xFFFF)
-                for d in range(1, D + 1):
-                    c = np.uint16(cost[y, x, d - 1])
-                    u = min(min(scratch[hp, d], mh2), np.uint16(min(scratch[hp, d - 1], scratch[hp, d + 1]) + p1))
-                    lh = np.uint16(c + u - m_h)
-                    u = min(min(vert[x, d], mv2), np.uint16(min(vert[x, d - 1], vert[x, d + 1]) + p1))
-                    lv = np.uint16(c + u - m_v)
-                    u = min(min(diag_a[sa, d], ma2), np.uint16(min(diag_a[sa, d - 1], diag_a[sa, d + 1]) + p1))
-                    la = np.uint16(c + u - m_a)
-                    u = min(min(diag_b[sb, d], mb2), np.uint16(min(diag_b[sb, d - 1], diag_b[sb, d + 1]) + p1))
-                    lb = np.uint16(c + u - m_b)
-                    scratch[hq, d] = lh
-                    scratch[2, d] = lv
-                    scratch[3, d] = la
-                    scratch[4, d] = lb
-                    n_h = min(n_h, lh)
-                    n_v = min(n_v, lv)
-                    n_a = min(n_a, la)
-                    n_b = min(n_b, lb)
-                    scratch[5, d] = np.uint16(lh + lv + la + lb)
-                for d in range(1, D + 1):
-                    vert[x, d] = scratch[2, d]
-                    diag_a[sa, d] = scratch[3, d]
-                    diag_b[sb, d] = scratch[4, d]
-                mins[1, sa] = n_a
-                mins[2, sb] = n_b
-            else:
-                for d in range(1, D + 1):
-                    c = np.uint16(cost[y, x, d - 1])
-                    u = min(min(scratch[hp, d], mh2), np.uint16(min(scratch[hp, d - 1], scratch[hp, d + 1]) + p1))
-                    lh = np.uint16(c + u - m_h)
-                    u = min(min(vert[x, d], mv2), np.uint16(min(vert[x, d - 1], vert[x, d + 1]) + p1))
-                    lv = np.uint16(c + u - m_v)
-                    scratch[hq, d] = lh
-                    scratch[2, d] = lv
-                    n_h = min(n_h, lh)
-                    n_v = min(n_v, lv)
-                    scratch[5, d] = np.uint16(lh + lv)
-                for d in range(1, D + 1):
-                    vert[x, d] = scratch[2, d]
+            n_a = np.uint16(0xFFFF)
+            n_b = np.uint16(0xFFFF)
+            for d in range(1, D + 1):
+                c = np.uint16(cost[y, x, d - 1])
+                u = min(min(scratch[hp, d], mh2), np.uint16(min(scratch[hp, d - 1], scratch[hp, d + 1]) + p1))
+                lh = np.uint16(c + u - m_h)
+                u = min(min(vert[0, x, d], mv2), np.uint16(min(vert[0, x, d - 1], vert[0, x, d + 1]) + p1))
+                lv = np.uint16(c + u - m_v)
+                u = min(min(diag_a[sa, d], ma2), np.uint16(min(diag_a[sa, d - 1], diag_a[sa, d + 1]) + p1))
+                la = np.uint16(c + u - m_a)
+                u = min(min(diag_b[sb, d], mb2), np.uint16(min(diag_b[sb, d - 1], diag_b[sb, d + 1]) + p1))
+                lb = np.uint16(c + u - m_b)
+                scratch[hq, d] = lh
+                scratch[2, d] = lv
+                scratch[3, d] = la
+                scratch[4, d] = lb
+                n_h = min(n_h, lh)
+                n_v = min(n_v, lv)
+                n_a = min(n_a, la)
+                n_b = min(n_b, lb)
+                scratch[5, d] = np.uint16(lh + lv + la + lb)
+            for d in range(1, D + 1):
+                vert[0, x, d] = scratch[2, d]
+                diag_a[sa, d] = scratch[3, d]
+                diag_b[sb, d] = scratch[4, d]
             # the sum goes to its target in a separate loop: with the aliasing total row in the main loop,
             # LLVM would not vectorise it
             if second_half:
+                base = np.uint64(W - 1 - x + d_offset)
+                n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
+                m = np.uint16(0xFFFF)
                 for d in range(D):
-                    row[x, d] = np.uint16(total[y, x, d] + scratch[5, d + 1])
+                    v = np.uint16(total[y, x, d] + scratch[5, d + 1])
+                    row[x, d] = v
+                    m = min(m, v)
+                best_left[x] = m
+                for d in range(n_in):  # right-view winners (see _row_winners)
+                    v = row[x, d]
+                    j = base + d
+                    b = best_right[j]
+                    better = v < b
+                    best_right[j] = v if better else b
+                    arg_right[j] = np.uint16(d) if better else arg_right[j]
             else:
                 for d in range(D):
                     total[y, x, d] = scratch[5, d + 1]
             mins[0, x] = n_v
+            mins[1, sa] = n_a
+            mins[2, sb] = n_b
             m_h = n_h
             hp = hq
         if second_half:
-            _select_row(row, valid_mask[y], d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_right,
+            _select_row(row, best_left, valid_mask[y], d_offset, d_full, uniqueness, lr_tolerance, subpixel,
                         arg_right, out[y])
+
+
+@kernel
+def _sweep_rows_4(cost, total, y_first, n_rows, backward, second_half, p1_, p2_, vert, mins, scratch, row,
+                  valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_left, best_right, arg_right,
+                  out):
+    """4-path version of :func:`_sweep_rows`: the horizontal and the vertical path of the sweep side.
+
+    The vertical path is double-buffered by row parity (``vert[(y+1) & 1]`` → ``vert[y & 1]``, the same rule
+    for both sweep directions), and each half has its own fused loop, so every pixel is one pass over D.
+    """
+    H, W, D = cost.shape
+    p1 = np.uint16(p1_)
+    p2 = np.uint16(p2_)
+    for k in range(n_rows):
+        y = y_first - k if backward else y_first + k
+        pv = (y + 1) & 1
+        cv = y & 1
+        hp = 0
+        for d in range(1, D + 1):
+            scratch[0, d] = 0
+        m_h = np.uint16(0)
+        if second_half:
+            _reset_winners(best_right, arg_right)
+        for i in range(W):
+            x = W - 1 - i if backward else i
+            hq = 1 - hp
+            m_v = mins[pv, x]
+            mh2 = np.uint16(m_h + p2)
+            mv2 = np.uint16(m_v + p2)
+            n_h = np.uint16(0xFFFF)
+            n_v = np.uint16(0xFFFF)
+            if second_half:
+                m = np.uint16(0xFFFF)
+                for d in range(1, D + 1):
+                    c = np.uint16(cost[y, x, d - 1])
+                    u = min(min(scratch[hp, d], mh2), np.uint16(min(scratch[hp, d - 1], scratch[hp, d + 1]) + p1))
+                    lh = np.uint16(c + u - m_h)
+                    u = min(min(vert[pv, x, d], mv2), np.uint16(min(vert[pv, x, d - 1], vert[pv, x, d + 1]) + p1))
+                    lv = np.uint16(c + u - m_v)
+                    scratch[hq, d] = lh
+                    vert[cv, x, d] = lv
+                    n_h = min(n_h, lh)
+                    n_v = min(n_v, lv)
+                    t = np.uint16(total[y, x, d - 1] + lh + lv)
+                    row[x, d - 1] = t
+                    m = min(m, t)
+                best_left[x] = m
+                base = np.uint64(W - 1 - x + d_offset)
+                n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
+                for d in range(n_in):  # right-view winners (see _row_winners)
+                    v = row[x, d]
+                    j = base + d
+                    b = best_right[j]
+                    better = v < b
+                    best_right[j] = v if better else b
+                    arg_right[j] = np.uint16(d) if better else arg_right[j]
+            else:
+                for d in range(1, D + 1):
+                    c = np.uint16(cost[y, x, d - 1])
+                    u = min(min(scratch[hp, d], mh2), np.uint16(min(scratch[hp, d - 1], scratch[hp, d + 1]) + p1))
+                    lh = np.uint16(c + u - m_h)
+                    u = min(min(vert[pv, x, d], mv2), np.uint16(min(vert[pv, x, d - 1], vert[pv, x, d + 1]) + p1))
+                    lv = np.uint16(c + u - m_v)
+                    scratch[hq, d] = lh
+                    vert[cv, x, d] = lv
+                    n_h = min(n_h, lh)
+                    n_v = min(n_v, lv)
+                    total[y, x, d - 1] = np.uint16(lh + lv)
+            mins[cv, x] = n_v
+            m_h = n_h
+            hp = hq
+        if second_half:
+            _select_row(row, best_left, valid_mask[y], d_offset, d_full, uniqueness, lr_tolerance, subpixel,
+                        arg_right, out[y])
+
+
+@kernel
+def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, p1, p2,
+                vert, diag_a, diag_b, mins, scratch, row, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
+                subpixel, best_left, best_right, arg_right, out):
+    """Aggregate ``n_rows`` rows from ``y_first`` downwards (forward sweep) or upwards (``backward``).
+
+    Forward sweep paths: left→right, top→bottom (and with ``diagonals`` the ones from (y−1, x−1) and
+    (y−1, x+1)); the backward sweep has the mirrored ones. First half (``second_half`` False): write the path
+    sum into ``total``. Second half: add ``total`` (the other sweep's paths) and select the disparity of each
+    completed row into ``out``. Everything is indexed directly: per-pixel array views would cost more (reference
+    counting) than the arithmetic.
+    """
+    if diagonals:
+        _sweep_rows_8(cost, total, y_first, n_rows, backward, second_half, p1, p2, vert, diag_a, diag_b,
+                      mins, scratch, row, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel,
+                      best_left, best_right, arg_right, out)
+    else:
+        _sweep_rows_4(cost, total, y_first, n_rows, backward, second_half, p1, p2, vert, mins, scratch, row,
+                      valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel, best_left, best_right,
+                      arg_right, out)
 
 
 @parallel_kernel
 def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
                          subpixel, out,
-                         fvert, fdiag_a, fdiag_b, fmins, fscratch, frow, fbest, farg,
-                         bvert, bdiag_a, bdiag_b, bmins, bscratch, brow, bbest, barg):
+                         fvert, fdiag_a, fdiag_b, fmins, fscratch, frow, fleft, fbest, farg,
+                         bvert, bdiag_a, bdiag_b, bmins, bscratch, brow, bleft, bbest, barg):
     """Semi-global aggregation of ``cost`` (H, W, D) uint8 (4 or 8 paths) and disparity selection into ``out``.
 
     ``total`` (H, W, D) uint16 is scratch space for the half-aggregated rows. The forward (``f*``) and backward
@@ -626,10 +737,10 @@ def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, d_offset, d
                 n = mid if phase == 0 else H - mid
                 _sweep_rows(cost, total, y0, n, False, second, diagonals, p1, p2, fvert, fdiag_a, fdiag_b, fmins,
                             fscratch, frow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel,
-                            fbest, farg, out)
+                            fleft, fbest, farg, out)
             else:  # backward sweep: rows H−1 … mid, then mid−1 … 0
                 y0 = H - 1 if phase == 0 else mid - 1
                 n = H - mid if phase == 0 else mid
                 _sweep_rows(cost, total, y0, n, True, second, diagonals, p1, p2, bvert, bdiag_a, bdiag_b, bmins,
                             bscratch, brow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel,
-                            bbest, barg, out)
+                            bleft, bbest, barg, out)

@@ -320,8 +320,8 @@ class ClassicalBackbone:
         _sgm.aggregate_and_select(
             cost, total, cfg.paths == 8, cfg.p1, cfg.p2, content, d_offset, self.max_disparity,
             float(cfg.uniqueness_ratio), cfg.lr_tolerance, cfg.subpixel, out,
-            f.vert, f.diag_a, f.diag_b, f.mins, f.scratch, f.row, f.best_right, f.arg_right,
-            b.vert, b.diag_a, b.diag_b, b.mins, b.scratch, b.row, b.best_right, b.arg_right)
+            f.vert, f.diag_a, f.diag_b, f.mins, f.scratch, f.row, f.best_left, f.best_right, f.arg_right,
+            b.vert, b.diag_a, b.diag_b, b.mins, b.scratch, b.row, b.best_left, b.best_right, b.arg_right)
         return out
 
     # ------------------------------------------------------------------------------------------- predict

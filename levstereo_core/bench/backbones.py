@@ -1,9 +1,11 @@
 """Backbone benchmark: the classical matcher against OpenCV's ``StereoSGBM`` on the same event stacks.
 
-Speed (ms per 480×640 pair, 192 disparities) and accuracy (1PE / 2PE / MAE over valid GT, official protocol:
-invalid predictions count as 0; plus the density of valid predictions) on synthetic stereo event stacks.
+Speed (ms per 480×640 pair, 192 disparities, wall and process CPU) and accuracy (1PE / 2PE / MAE over valid GT,
+official protocol: invalid predictions count with 0; plus 1PE over the valid predictions and their density) on
+frames of the project's simulator (:func:`simulated_frames`, ``levstereo_core.sim``): SBN event windows → the
+representations of :mod:`levstereo_core.representations` → both matchers.
 
-Synthetic pairs (:func:`synthetic_pair`): a slanted background plane and fronto-parallel rectangles, each carrying
+Synthetic pairs (used by the tests, no simulator needed) (:func:`synthetic_pair`): a slanted background plane and fronto-parallel rectangles, each carrying
 a sparse random "event field" (edge-like occupancy, polarity, age) in its own texture coordinates; the left view
 samples each surface at ``x``, the right view at ``x − d`` (occlusions by depth order), so the right stack is the
 left one shifted by the ground-truth disparity. A band of the background and one rectangle carry no events
@@ -24,8 +26,8 @@ from scipy.ndimage import gaussian_filter
 from levstereo_core.bench.timing import BenchResult
 from levstereo_core.metrics import MetricsAccumulator, prediction_density
 
-__all__ = ["SyntheticPair", "synthetic_pair", "STACK_STYLES", "render_stacks", "stacks_to_gray", "sgbm_predict", "make_sgbm",
-           "run"]
+__all__ = ["SyntheticPair", "synthetic_pair", "STACK_STYLES", "render_stacks", "stacks_to_gray", "SGBM_SETTINGS",
+           "make_sgbm", "sgbm_predict", "SimulatedFrame", "simulated_frames", "run"]
 
 STACK_STYLES: dict[str, int] = {
     "histogram": 2, "mdes": 12, "concentration": 1, "voxelgrid": 12,
@@ -230,16 +232,24 @@ def stacks_to_gray(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.
     return (np.rint((gl - lo) * scale).astype(np.uint8), np.rint((gr - lo) * scale).astype(np.uint8))
 
 
-def make_sgbm(max_disparity: int = 192, block_size: int = 5, mode: str = "sgbm"):
-    """OpenCV StereoSGBM with the usual settings (P1 = 8·b², P2 = 32·b², uniqueness 10, LR check 1 px)."""
+SGBM_SETTINGS = dict(block_size=5, p1_factor=16, p2_factor=64, uniqueness=5, disp12_max_diff=1)
+"""OpenCV SGBM settings: the best of a grid (block 3/5/7/9, P1/P2 = 4/16, 8/32, 16/64 · b², uniqueness 5/10,
+speckle filter on/off) on the same simulator frames the classical matcher was tuned on."""
+
+
+def make_sgbm(max_disparity: int = 192, *, block_size: int = SGBM_SETTINGS["block_size"], mode: str = "sgbm"):
+    """OpenCV StereoSGBM (MODE_SGBM: 5 paths, single-threaded) with :data:`SGBM_SETTINGS`."""
     import cv2
 
     modes = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
              "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
     num = int(np.ceil(max_disparity / 16) * 16)
+    b2 = block_size * block_size
     return cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=block_size,
-                                 P1=8 * block_size ** 2, P2=32 * block_size ** 2, disp12MaxDiff=1,
-                                 uniquenessRatio=10, speckleWindowSize=0, speckleRange=0, mode=modes[mode])
+                                 P1=SGBM_SETTINGS["p1_factor"] * b2, P2=SGBM_SETTINGS["p2_factor"] * b2,
+                                 disp12MaxDiff=SGBM_SETTINGS["disp12_max_diff"],
+                                 uniquenessRatio=SGBM_SETTINGS["uniqueness"], speckleWindowSize=0, speckleRange=0,
+                                 mode=modes[mode])
 
 
 def sgbm_predict(matcher, gray_left: np.ndarray, gray_right: np.ndarray) -> np.ndarray:
@@ -250,58 +260,135 @@ def sgbm_predict(matcher, gray_left: np.ndarray, gray_right: np.ndarray) -> np.n
     return disp
 
 
-def _median_ms(fn, repeat: int) -> float:
+# ------------------------------------------------------------------------------------------- simulator frames
+@dataclass(frozen=True, eq=False)
+class SimulatedFrame:
+    """One evaluation frame of the simulator: the SBN event windows of both cameras and the GT disparity."""
+
+    seed: int
+    t_d: int
+    left: object  # levstereo_core.events.Events
+    right: object
+    disparity: np.ndarray  # (H, W) float32, 0 = no GT
+
+
+def simulated_frames(seeds, *, duration_s: float, num_events: int, frames_per_seed: int) -> list[SimulatedFrame]:
+    """GT frames of simulated recordings (``levstereo_core.sim``, 640×480 default rig) with their event windows.
+
+    Per seed, the last ``frames_per_seed`` GT frames that have ``num_events`` events before them in both cameras;
+    windows as the official protocol: the N events before ``t_d`` (SBN), cropped to the common time range.
+    """
+    from levstereo_core.datasets.records import DisparityFrame
+    from levstereo_core.events import concatenate
+    from levstereo_core.pipeline import FusionConfig, crop_to_common_range, window_from_events
+    from levstereo_core.sim import EventChunk, SimConfig, Simulation
+
+    config = FusionConfig(num_events=int(num_events))
+    out = []
+    for seed in seeds:
+        chunks = {"left": [], "right": []}
+        gts = []
+        for item in Simulation(SimConfig(seed=int(seed), duration_s=float(duration_s))).items():
+            if isinstance(item, EventChunk):
+                chunks[item.camera].append(item.events)
+            elif isinstance(item, DisparityFrame):
+                gts.append(item)
+        streams = {cam: concatenate(c) for cam, c in chunks.items()}
+        usable = []
+        for gt in gts:
+            left = window_from_events(streams["left"], gt.t_ns, config)
+            right = window_from_events(streams["right"], gt.t_ns, config)
+            if len(left) == num_events and len(right) == num_events:
+                left, right = crop_to_common_range(left, right)
+                disparity = np.nan_to_num(np.asarray(gt.disparity, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+                usable.append(SimulatedFrame(int(seed), int(gt.t_ns), left, right, disparity))
+        out.extend(usable[-frames_per_seed:])
+    return out
+
+
+# ------------------------------------------------------------------------------------------- benchmark
+def _median_ms(fn, repeat: int) -> tuple[float, float]:
+    """Median wall and process-CPU time of ``fn()`` in ms (after one warm-up call)."""
     fn()
-    samples = []
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        samples.append(time.perf_counter() - t0)
-    return float(np.median(samples) * 1e3)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
+
+
+def _stacks(frame: SimulatedFrame, representation: str, height: int, width: int):
+    from levstereo_core import representations
+
+    return (representations.build(representation, frame.left, height, width),
+            representations.build(representation, frame.right, height, width))
 
 
 def run(quick: bool = False) -> list[BenchResult]:
-    """Classical vs SGBM at 480×640, 192 disparities: time and accuracy on synthetic stacks."""
+    """Classical vs SGBM at 480×640, 192 disparities, on simulator frames: time and accuracy.
+
+    Seeds 2, 3 (the matchers were tuned on seed 1). Full run: 2 frames per seed, SBN N = 500 000, all eight
+    representations (Concentration with an *untrained* net: a 1-channel input, not the paper's). Quick: one
+    frame, N = 300 000, three representations.
+    """
     from levstereo_core.backbones import make_backbone
 
-    import cv2
-
     H, W, D = 480, 640, 192
-    styles = ["mdes", "histogram", "tore", "voxelgrid"] if quick else list(STACK_STYLES)
-    n_scenes = 1 if quick else 3
-    repeat = 3 if quick else 7
-    rng = np.random.default_rng(2024)
+    if quick:
+        frames = simulated_frames([2], duration_s=0.4, num_events=300_000, frames_per_seed=1)
+        reps = ["mdes", "histogram", "tore"]
+        repeat = 3
+    else:
+        frames = simulated_frames([2, 3], duration_s=0.6, num_events=500_000, frames_per_seed=2)
+        reps = ["histogram", "mdes", "concentration", "voxelgrid", "tore", "timesurface", "ergo12", "tencode"]
+        repeat = 7
+    if not frames:
+        raise RuntimeError("the simulator produced no usable frame (too few events before every GT frame)")
     classical = make_backbone("classical", max_disparity=D)
+    full_range = make_backbone("classical", max_disparity=D, prune_range=False)
     sgbm = make_sgbm(D)
-    acc_c, acc_s = MetricsAccumulator(), MetricsAccumulator()
-    dens_c, dens_s = [], []
-    t_c, t_s = [], []
-    for scene in range(n_scenes):
-        pair = synthetic_pair(rng, H, W, D)
-        for k, style in enumerate(styles):
-            left, right = render_stacks(pair, style)
-            gl, gr = stacks_to_gray(left, right)
-            pred_c = classical.predict(left, right)
-            pred_s = sgbm_predict(sgbm, gl, gr)
-            acc_c.add(pred_c, pair.disparity)
-            acc_s.add(pred_s, pair.disparity)
-            dens_c.append(prediction_density(pred_c, pair.disparity))
-            dens_s.append(prediction_density(pred_s, pair.disparity))
-            if scene == 0 and k < 2:
-                t_c.append(_median_ms(lambda: classical.predict(left, right), repeat))
-                t_s.append(_median_ms(lambda: sgbm_predict(sgbm, gl, gr), repeat))
-    mc, _ = acc_c.result()
-    ms, n = acc_s.result()
-    note = f"480x640, D=192, {n} synthetic pairs, styles {'/'.join(styles)}"
-    threads = cv2.getNumThreads()
-    out = [
-        BenchResult("classical predict 480x640 D=192", float(np.median(t_c)), "ms", target=300.0),
-        BenchResult("OpenCV StereoSGBM (MODE_SGBM) 480x640 D=192", float(np.median(t_s)), "ms",
-                    note=f"cv2 threads {threads}"),
-    ]
+    acc = {k: MetricsAccumulator() for k in ("classical", "sgbm")}
+    acc_valid = {k: MetricsAccumulator(only_predicted=True) for k in ("classical", "sgbm")}
+    density = {k: [] for k in ("classical", "sgbm")}
+    searched = []
+    timings = {}
+    for i, frame in enumerate(frames):
+        for rep in reps:
+            left, right = _stacks(frame, rep, H, W)
+            gray_l, gray_r = stacks_to_gray(left, right)
+            preds = {"classical": classical.predict(left, right), "sgbm": sgbm_predict(sgbm, gray_l, gray_r)}
+            searched.append(classical.last_candidates[1])
+            for k, pred in preds.items():
+                acc[k].add(pred, frame.disparity)
+                acc_valid[k].add(pred, frame.disparity)
+                density[k].append(prediction_density(pred, frame.disparity))
+            if i == 0 and rep in ("mdes", "histogram"):
+                timings[(rep, "classical")] = _median_ms(lambda: classical.predict(left, right), repeat)
+                timings[(rep, "full")] = _median_ms(lambda: full_range.predict(left, right), repeat)
+                timings[(rep, "sgbm")] = _median_ms(lambda: sgbm_predict(sgbm, gray_l, gray_r), repeat)
+    m = {k: a.result()[0] for k, a in acc.items()}
+    mv = {k: a.result()[0] for k, a in acc_valid.items()}
+    n = acc["classical"].count
+    where = f"{n} simulator frame×representation pairs, seeds {sorted({f.seed for f in frames})}"
+    out = []
+    for rep in ("mdes", "histogram"):
+        c = timings[(rep, "classical")]
+        f = timings[(rep, "full")]
+        g = timings[(rep, "sgbm")]
+        C = STACK_STYLES[rep]
+        out.append(BenchResult(f"classical predict 480x640 D=192, {rep} (C={C})", c[0], "ms", target=300.0,
+                               note=f"process CPU {c[1]:.0f} ms, searched {classical.last_candidates[1]} candidates"))
+        out.append(BenchResult(f"classical, full 192-candidate search, {rep}", f[0], "ms", target=300.0,
+                               note=f"process CPU {f[1]:.0f} ms"))
+        out.append(BenchResult(f"OpenCV StereoSGBM 480x640 D=192, {rep} as 8-bit", g[0], "ms",
+                               note=f"process CPU {g[1]:.0f} ms"))
     for key, unit in (("1PE", "%"), ("2PE", "%"), ("MAE", "px")):
-        out.append(BenchResult(f"classical {key}", mc[key], unit, note=note))
-        out.append(BenchResult(f"SGBM {key}", ms[key], unit, note=note))
-    out.append(BenchResult("classical density (valid pred on valid GT)", float(np.mean(dens_c)), "%"))
-    out.append(BenchResult("SGBM density (valid pred on valid GT)", float(np.mean(dens_s)), "%"))
+        out.append(BenchResult(f"classical {key} (official: invalid counts)", m["classical"][key], unit, note=where))
+        out.append(BenchResult(f"SGBM {key} (official: invalid counts)", m["sgbm"][key], unit, note=where))
+    for k, name in (("classical", "classical"), ("sgbm", "SGBM")):
+        out.append(BenchResult(f"{name} 1PE over its valid predictions", mv[k]["1PE"], "%"))
+        out.append(BenchResult(f"{name} density (valid predictions on valid GT)", float(np.mean(density[k])), "%"))
+    out.append(BenchResult("classical candidates searched (median, of 192)", float(np.median(searched)), ""))
     return out
