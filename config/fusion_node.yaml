@@ -32,7 +32,7 @@ fusion_node:
     stream_reliability: "best_effort"
     # subscription queue of each event topic
     event_queue_depth: 500
-    # packets per camera waiting for the ingest thread; beyond, the oldest are dropped and counted (bounded memory when ingestion falls behind)
+    # packets per camera waiting for the ingest thread; beyond, best-effort streams drop the oldest (counted), reliable streams hold the publisher back
     inbox_capacity: 4000
     # packets per camera decoded together when ingestion is behind
     ingest_batch: 64
@@ -118,8 +118,8 @@ fusion_node:
     bth.official_shift_ns: 1000
     # add = fictitious events on top of the N real ones (official); keep_total = drop as many of the oldest real events per stream (one of: add, keep_total)
     bth.count_mode: "add"
-    # merge the right stream on a second thread for large streams (same result; helps when a core is free, not on an oversubscribed machine)
-    bth.parallel_merge: true
+    # merge the right stream on a second thread for large streams (same result; measured: marginal gain with a free core, a loss on a busy machine)
+    bth.parallel_merge: false
     # --- vsh.*: levstereo_core.hallucination.vsh.VSHConfig
     # odd patch side around each hint
     vsh.patch_size: 3

@@ -89,8 +89,8 @@ class FusionNodeConfig:
                                     "infos, LiDAR): best_effort = sensor data, matches any publisher; reliable = "
                                     "lossless from a reliable publisher (replay_node)", choices=qos.STREAM_RELIABILITY)
     event_queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "subscription queue of each event topic")
-    inbox_capacity: int = param(4000, "packets per camera waiting for the ingest thread; beyond, the oldest are "
-                                "dropped and counted (bounded memory when ingestion falls behind)")
+    inbox_capacity: int = param(4000, "packets per camera waiting for the ingest thread; beyond, best-effort "
+                                "streams drop the oldest (counted), reliable streams hold the publisher back")
     ingest_batch: int = param(64, "packets per camera decoded together when ingestion is behind")
     diagnostics_period_s: float = param(1.0, "period of /diagnostics")
     warn_period_s: float = param(5.0, "a repeated warning is logged at most once per this many seconds")
@@ -119,6 +119,26 @@ class _Stats:
                 return float("nan"), float("nan"), float("nan")
             a = np.asarray(self._v)
         return float(a[-1]), float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def warm_up_kernels(fusion_config: FusionConfig, backbone, bth_config=None, vsh_config=None) -> None:
+    """One tiny request through the configured pipeline plus the ingest path: loads every numba kernel from
+    the cache (or compiles it) before the first real request, so its latency is the steady-state one. Tests
+    call it once in-process to fill the cache before starting several nodes."""
+    h, w = 48, 256
+    rng = np.random.default_rng(0)
+    n = 4000
+    x = rng.integers(8, w - 8, n)
+    y = rng.integers(0, h, n)
+    t = np.sort(rng.integers(0, 10_000_000, n))
+    p = rng.integers(0, 2, n)
+    left = Events(x=x, y=y, t=t, p=p)
+    right = Events(x=np.maximum(x - 4, 0), y=y, t=t, p=p)
+    hints = np.zeros((h, w), np.float32)
+    hints[::6, 20::10] = 4.0
+    pipeline = FusionPipeline(fusion_config, h, w, backbone, bth_config=bth_config, vsh_config=vsh_config)
+    pipeline.run(left, right, HintMap(disparity=hints, t_z=9_000_000), 10_000_000)
+    warm_up_ingest(left[:200], h, w)
 
 
 def warm_up_ingest(events, height: int, width: int) -> None:
@@ -214,6 +234,7 @@ class FusionNode(Node):
         self._ingested = threading.Condition()
         self._inbox = {side: deque(maxlen=max(1, self.cfg.inbox_capacity)) for side in ("left", "right")}
         self._inbox_cv = threading.Condition()
+        self._lossless = self.cfg.stream_reliability == "reliable"
         self._overflow_reported = 0
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -310,9 +331,14 @@ class FusionNode(Node):
         box = self._inbox[side]
         with self._inbox_cv:
             if len(box) >= box.maxlen:
-                self.counters.add("inbox_overflow")  # the oldest packet is dropped: the ingest thread is behind
+                if self._lossless:
+                    # reliable streams: wait for room, so DDS holds the packets back and the publisher is paced
+                    while len(box) >= box.maxlen and not self._stop.is_set():
+                        self._inbox_cv.wait(timeout=0.1)
+                else:
+                    self.counters.add("inbox_overflow")  # the oldest packet is dropped: the ingest thread is behind
             box.append(raw)
-            self._inbox_cv.notify()
+            self._inbox_cv.notify_all()
 
     def _ingest_loop(self) -> None:
         """Ingest thread: drain the inboxes in batches → parse → decode (runs) → clock sync → rectify → history."""
@@ -325,6 +351,7 @@ class FusionNode(Node):
                 for side, box in self._inbox.items():
                     n = min(len(box), self.cfg.ingest_batch)
                     batches[side] = [box.popleft() for _ in range(n)]
+                self._inbox_cv.notify_all()  # room again (a reliable-stream callback may be waiting)
             if self.counters.get("inbox_overflow") > self._overflow_reported:
                 self._overflow_reported = self.counters.get("inbox_overflow")
                 self._problem("inbox_overflows", "ingestion is behind the packet rate: oldest packets dropped "
@@ -550,25 +577,9 @@ class FusionNode(Node):
                 self.log.error(f"request t_d = {t_d} failed: {exc!r}")
 
     def _warm_up(self) -> None:
-        """One tiny request through the configured pipeline: loads every numba kernel from the cache (or
-        compiles it) before the first real request, so its latency is the steady-state one."""
         t0 = time.perf_counter()
         try:
-            h, w = 48, 256
-            rng = np.random.default_rng(0)
-            n = 4000
-            x = rng.integers(8, w - 8, n)
-            y = rng.integers(0, h, n)
-            t = np.sort(rng.integers(0, 10_000_000, n))
-            p = rng.integers(0, 2, n)
-            left = Events(x=x, y=y, t=t, p=p)
-            right = Events(x=np.maximum(x - 4, 0), y=y, t=t, p=p)
-            hints = np.zeros((h, w), np.float32)
-            hints[::6, 20::10] = 4.0
-            pipeline = FusionPipeline(self.fusion_config, h, w, self.backbone, bth_config=self.bth_config,
-                                      vsh_config=self._vsh_for_pipeline())
-            pipeline.run(left, right, HintMap(disparity=hints, t_z=9_000_000), 10_000_000)
-            warm_up_ingest(left[:200], h, w)
+            warm_up_kernels(self.fusion_config, self.backbone, self.bth_config, self._vsh_for_pipeline())
         except Exception as exc:
             self.log.warning(f"warm-up failed (requests will compile on first use): {exc!r}")
             return
@@ -709,6 +720,8 @@ class FusionNode(Node):
         self._stop.set()
         with self._cv:
             self._cv.notify_all()
+        with self._inbox_cv:
+            self._inbox_cv.notify_all()
         self._worker.join(timeout=10.0)
         self._ingester.join(timeout=5.0)
         c = self.counters.snapshot()

@@ -46,10 +46,12 @@ STREAM_RELIABILITY = ("best_effort", "reliable")
 
 
 def stream_qos(reliability: str = "best_effort", depth: int = 5) -> QoSProfile:
-    """Subscription QoS of a sensor stream: sensor data (best effort, matches every publisher) or reliable
-    (lossless from a reliable publisher such as replay_node; does not match best-effort drivers)."""
+    """Subscription QoS of a sensor stream: sensor data (best effort, keep last ``depth``; matches every
+    publisher) or reliable + keep all (lossless from a reliable publisher such as replay_node, which a slow
+    subscriber then paces; does not match best-effort drivers)."""
     if reliability == "reliable":
-        return result_qos(depth)
+        return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
     return sensor_qos(depth)
 
 

@@ -18,3 +18,15 @@ def private_domain(module_name: str) -> int:
     """A domain id in [1, 100] from the module name and the process id (parallel runs do not collide)."""
     h = int(hashlib.sha1(module_name.encode()).hexdigest(), 16)
     return 1 + (h + os.getpid() * 7) % 100
+
+
+def fill_kernel_cache(methods=("bth",)) -> None:
+    """Compile (or load) every kernel a fusion_node uses once in the test process, so that the node processes
+    started next load them from the on-disk cache instead of each compiling them in parallel."""
+    from levstereo_core.backbones import make_backbone
+    from levstereo_core.pipeline import FusionConfig
+    from levstereo_ros.fusion_node import warm_up_kernels
+
+    backbone = make_backbone("classical", max_disparity=48)
+    for method in methods:
+        warm_up_kernels(FusionConfig(method=method), backbone)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ros_harness import REPO, NodeProcess, Peer, private_domain
+from ros_harness import REPO, NodeProcess, Peer, fill_kernel_cache, private_domain
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -32,6 +32,7 @@ def run(tmp_path_factory):
     with open_recording(BAG) as rec:
         gt_stamps = [f.t_ns for f in rec.ground_truth()]
     out = tmp_path_factory.mktemp("e2e")
+    fill_kernel_cache()
     params = REPO / "config" / "demo_bth.yaml"
     peer = Peer(DOMAIN, "e2e_peer")
     disparities = peer.collect(DisparityImage, "/disparity", QoSProfile(depth=100,
@@ -43,7 +44,7 @@ def run(tmp_path_factory):
             "evaluator.summary_every": 1})
         nodes["lidar"] = NodeProcess("lidar_node", DOMAIN, out, params_files=[params])
         nodes["fusion"] = NodeProcess("fusion_node", DOMAIN, out, params_files=[params])
-        nodes["fusion"].wait_for_log("ready to serve", 120)
+        nodes["fusion"].wait_for_log("ready to serve", 240)
         replay = NodeProcess("replay_node", DOMAIN, out, params_files=[params], params={"replay.bag": str(BAG)})
         assert replay.wait_exit(120) == 0, replay.log[-3000:]
         assert "Traceback" not in replay.log

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from ros_harness import NodeProcess, Peer, private_domain
+from ros_harness import NodeProcess, Peer, fill_kernel_cache, private_domain
 
 pytestmark = pytest.mark.ros
 
@@ -95,6 +95,7 @@ def rig(tmp_path_factory):
     from levstereo_ros.conversions import make_camera_info
 
     log_dir = tmp_path_factory.mktemp("fusion")
+    fill_kernel_cache()
     peer = Peer(DOMAIN, "fusion_peer")
     rel = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     out = {"bth": peer.collect(DisparityImage, "/disparity", rel),
@@ -125,6 +126,7 @@ def rig(tmp_path_factory):
         # requests from a 20 Hz timer on the simulated clock the test publishes, and one at every scan
         "timer": NodeProcess("fusion_node", DOMAIN, log_dir, node_name="fusion_timer", params={
             **COMMON, "rate_hz": 20.0, "use_sim_time": True, "serve_on_scan": True, "fusion.method": "bth",
+            "request_queue": 32,  # the simulated clock runs faster than inference here: queue, do not refuse
             "hints_source": "points", "hints.T_cam_lidar": [float(v) for v in T.reshape(-1)]},
             remaps={"disparity": "/timer/disparity", "disparity/image": "/timer/disparity/image",
                     "disparity/image_color": "/timer/disparity/image_color", "disparity/request": "/timer/request"}),
@@ -136,8 +138,8 @@ def rig(tmp_path_factory):
         peer.wait_for_subscribers(pubs["request"], 2)
         peer.wait_for_subscribers(pubs["cloud"], 2)
         for node in nodes.values():
-            node.wait_for_log("calibration 160x120", 60)
-            node.wait_for_log("ready to serve", 60)
+            node.wait_for_log("calibration 160x120", 240)
+            node.wait_for_log("ready to serve", 240)
         rig = Rig(peer, pubs, nodes, out, diags, scene)
         rig.prime()
         rig.play_scene()
