@@ -120,3 +120,14 @@ def test_scan_buffer_picks_latest_at_or_before():
     assert buf.latest_at(250).t_z == 200
     assert buf.latest_at(400).t_z == 400
     assert buf.latest_at(150) is None
+
+
+def test_secff_concentration_gets_the_mdes_stack(streams):
+    from levstereo_core.backbones import make_backbone
+
+    backbone = make_backbone("secff", representation="concentration", max_disparity=24)
+    assert backbone.has_concentration_net
+    assert not make_backbone("secff", representation="mdes", max_disparity=24).has_concentration_net
+    config = FusionConfig(method="none", representation="concentration", num_events=1000)
+    inputs = FusionPipeline(config, H, W, backbone).prepare(streams[0], streams[1], None, 50_000_000)
+    assert inputs.left_stack.shape == (12, H, W)

@@ -184,6 +184,12 @@ class SECFFBackbone:
             return (LIDAR_SPARSE_CONV_PREFIX,), True
         return (), False
 
+    @property
+    def has_concentration_net(self) -> bool:
+        """True for ``concentration``: the pipeline then hands over the 12-channel MDES stack, so the network's own
+        (trained) ConcentrationNet runs instead of the representation module's separate one."""
+        return bool(self.network.uses_concentration)
+
     # -- training-level API -------------------------------------------------------------------------------
     def forward(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None = None) -> list[torch.Tensor]:
         """Batched forward: ``B×C×H×W`` stacks (H, W multiples of the network's need), optional ``B×1×H×W`` hints

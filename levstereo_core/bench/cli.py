@@ -12,7 +12,7 @@ from levstereo_core.bench.timing import BenchResult
 SUITES: dict[str, list[str]] = {
     "core": ["levstereo_core.bench.codecs", "levstereo_core.bench.history", "levstereo_core.bench.representations"],
     "hallucination": ["levstereo_core.bench.hallucination"],
-    "backbones": ["levstereo_core.bench.backbones"],
+    "backbones": ["levstereo_core.bench.backbones", "levstereo_core.bench.secff"],
     "nodes": ["levstereo_core.bench.nodes"],
     "fuzz": ["levstereo_core.bench.fuzz"],
 }
