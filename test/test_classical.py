@@ -123,10 +123,11 @@ def test_fused_aggregation_and_selection_match_references(rng):
     assert np.count_nonzero(expected) > 10  # the comparison is not vacuous
 
 
-def test_matching_cost_matches_direct_window_sum(rng):
-    C, Hc, Wc, Dc, r, trunc = 3, 6, 12, 5, 1, 20
-    q_left = rng.integers(0, 85, (Hc, C, Wc)).astype(np.uint8)
-    q_right = rng.integers(0, 85, (Hc, C, Wc)).astype(np.uint8)
+@pytest.mark.parametrize("C, top, trunc", [(3, 85, 20), (5, 51, 40), (12, 21, 21)])  # levels = 255 // C
+def test_matching_cost_matches_direct_window_sum(rng, C, top, trunc):
+    Hc, Wc, Dc, r = 6, 12, 5, 1
+    q_left = rng.integers(0, top + 1, (Hc, C, Wc)).astype(np.uint8)
+    q_right = rng.integers(0, top + 1, (Hc, C, Wc)).astype(np.uint8)
     mirror = np.zeros((Hc, C, Wc + Dc), np.uint8)
     mirror[:, :, :Wc] = q_right[:, :, ::-1]
     factor = 255.0 / ((2 * r + 1) ** 2 * C * trunc)
@@ -330,3 +331,33 @@ def test_predict_releases_the_gil(backbone):
     # with the GIL held for the whole kernel time this loop would stall; it keeps ticking instead
     gaps = np.diff([t0] + ticks)
     assert len(ticks) > 5 and gaps.max() < 0.5 * elapsed
+
+
+def test_cost_with_candidate_offset_is_a_slice_of_the_full_volume(rng):
+    C, Hc, Wc, Dc, r, trunc = 2, 5, 30, 12, 1, 40
+    q_left = rng.integers(0, 128, (Hc, C, Wc)).astype(np.uint8)
+    mirror = np.zeros((Hc, C, Wc + Dc), np.uint8)
+    mirror[:, :, :Wc] = rng.integers(0, 128, (Hc, C, Wc)).astype(np.uint8)
+    full = np.zeros((Hc, Wc, Dc), np.uint8)
+    _sgm.matching_cost(q_left, mirror, r, trunc, 0.3, 2, 0, full)
+    part = np.zeros((Hc, Wc, 5), np.uint8)
+    _sgm.matching_cost(q_left, mirror, r, trunc, 0.3, 2, 4, part)
+    np.testing.assert_array_equal(part, full[:, :, 4:9])
+
+
+def test_range_pruning_searches_fewer_candidates_with_the_same_answer():
+    pair = synthetic_pair(np.random.default_rng(11), 240, 320, 96)  # disparities within 8 … 82
+    left, right = render_stacks(pair, "voxelgrid")
+    pruned = create(max_disparity=192)
+    full = create(max_disparity=192, prune_range=False)
+    a = pruned.predict(left, right)
+    b = full.predict(left, right)
+    first, count = pruned.last_candidates
+    assert full.last_candidates == (0, 192)
+    assert count <= 128 and count % 16 == 0
+    assert first <= pair.disparity.min() and first + count >= pair.disparity.max()
+    both = (a > 0) & (b > 0)
+    assert both.mean() > 0.5
+    assert np.mean(np.abs(a[both] - b[both]) < 0.01) > 0.98  # identical where both answer
+    err = np.abs(a - pair.disparity)
+    assert (err[(a > 0) & pair.visible_right & pair.occupancy_left] <= 1).mean() >= 0.95

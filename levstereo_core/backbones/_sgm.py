@@ -221,22 +221,42 @@ def texture_map(q_left, radius, grad, out):
 @kernel
 def _pixel_cost_row(q_left, q_right_mirror, y, truncation, worst, d_offset, row):
     """Per-pixel cost of row y: Σ_c min(|qL − qR|, T) for every (x, k) (uint16 (W, D)) of the candidates
-    ``d = d_offset + k``; ``worst`` where x − d < 0."""
+    ``d = d_offset + k``; ``worst`` where x − d < 0.
+
+    Direct (unsigned) indexing instead of per-pixel slices: a slice is a new array object with reference
+    counting, which costs more than the arithmetic here; unsigned indices also need no wraparound check.
+    Channels go four at a time through one loop (fewer passes over the accumulator); their 4-sum fits a byte
+    because ``T ≤ ⌊255 / C⌋ ≤ 63`` whenever C ≥ 4.
+    """
     H, C, W = q_left.shape
     D = row.shape[1]
     t = np.uint8(truncation)
-    # Direct (unsigned) indexing instead of per-pixel slices: a slice is a new array object with reference
-    # counting, which costs more than the arithmetic here; unsigned indices also need no wraparound check.
+    C4 = C - C % 4
     for x in range(W):
         n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
         base = np.uint64(W - 1 - x + d_offset)
         for d in range(D):
             row[x, d] = 0
-        for c in range(C):
+        for c in range(0, C4, 4):
+            l0 = q_left[y, c, x]
+            l1 = q_left[y, c + 1, x]
+            l2 = q_left[y, c + 2, x]
+            l3 = q_left[y, c + 3, x]
+            for d in range(n_in):
+                r0 = q_right_mirror[y, c, base + d]
+                r1 = q_right_mirror[y, c + 1, base + d]
+                r2 = q_right_mirror[y, c + 2, base + d]
+                r3 = q_right_mirror[y, c + 3, base + d]
+                # unsigned |a − b| = max − min keeps the arithmetic in 8/16-bit lanes
+                a0 = min(np.uint8(max(l0, r0) - min(l0, r0)), t)
+                a1 = min(np.uint8(max(l1, r1) - min(l1, r1)), t)
+                a2 = min(np.uint8(max(l2, r2) - min(l2, r2)), t)
+                a3 = min(np.uint8(max(l3, r3) - min(l3, r3)), t)
+                row[x, d] = np.uint16(row[x, d] + np.uint8(np.uint8(a0 + a1) + np.uint8(a2 + a3)))
+        for c in range(C4, C):
             lv = q_left[y, c, x]
             for d in range(n_in):
                 rv = q_right_mirror[y, c, base + d]
-                # unsigned |a − b| = max − min keeps the arithmetic in 8/16-bit lanes
                 a = np.uint8(max(lv, rv) - min(lv, rv))
                 row[x, d] = np.uint16(row[x, d] + min(a, t))
         for d in range(n_in, np.uint64(D)):

@@ -271,7 +271,7 @@ class ClassicalBackbone:
         C, H, W = left.shape
         h, w = H // f, W // f
         d_coarse = -(-D // f)
-        if not cfg.prune_range or h < 8 or w < 2 * d_coarse or D < 64:
+        if not cfg.prune_range or h < 8 or w <= d_coarse + 8 or D < 64:
             return 0, D
         if self._coarse is None:
             self._coarse = ClassicalBackbone(dataclasses.replace(
