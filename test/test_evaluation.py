@@ -66,3 +66,19 @@ def test_eval_refuses_learned_only_methods_with_the_classical_backbone(tiny_bag,
     from levstereo_core.cli import main
 
     assert main(["eval", str(tiny_bag), "--methods", "concat", "--out", str(tmp_path)]) == 2
+
+
+def test_several_recordings_are_one_set(tiny_bag):
+    from levstereo_core.evaluation.sources import MultiSource
+    from levstereo_core.pipeline import FusionConfig
+
+    one = bag_source(tiny_bag)
+    both = MultiSource([one, bag_source(tiny_bag)])
+    frames = list(both.frames(0))
+    n = len(list(one.frames(0)))
+    assert [f.index for f in frames] == list(range(2 * n))
+    assert frames[0].source is both.sources[0] and frames[n].source is both.sources[1]
+    config = FusionConfig(num_events=1000)
+    last = frames[-1]
+    w = last.source.window("left", last.t_d, config)
+    assert len(w) == 1000 and w.t_max < last.t_d

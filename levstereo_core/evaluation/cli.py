@@ -15,7 +15,7 @@ from pathlib import Path
 from levstereo_core.evaluation import offsets as offsets_mod
 from levstereo_core.evaluation.panels import PanelCollector
 from levstereo_core.evaluation.runner import DEFAULT_METHODS, LEARNED_ONLY_METHODS, evaluate_grid, select_frames
-from levstereo_core.evaluation.sources import SourceError, open_source
+from levstereo_core.evaluation.sources import SourceError, open_sources
 from levstereo_core.evaluation.tables import to_csv, to_markdown
 from levstereo_core.pipeline import FusionConfig, REPRESENTATION_NAMES
 
@@ -24,7 +24,8 @@ OFFSET_METHODS = ("baseline", "guided", "vsh", "bth", "bth_single")  # baseline:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("source", help="a rosbag2 (mcap/sqlite3), a DSEC sequence folder or an M3ED sequence")
+    parser.add_argument("source", nargs="+", help="rosbag2 (mcap/sqlite3), DSEC sequence folder(s) or M3ED "
+                        "sequence(s); several are evaluated as one set (metrics averaged over all their frames)")
     parser.add_argument("--backbone", choices=("classical", "secff"), default="classical")
     parser.add_argument("--checkpoint", help="secff: one checkpoint for every representation")
     parser.add_argument("--checkpoint-dir", help="secff: a folder with <representation>.pth per representation")
@@ -92,7 +93,7 @@ def main(args: argparse.Namespace) -> int:
               "(--backbone secff --checkpoint ...)", file=sys.stderr)
         return 2
     try:
-        source = open_source(args.source)
+        source = open_sources(args.source)
     except (SourceError, OSError, ValueError) as exc:
         print(f"levstereo eval: {exc}", file=sys.stderr)
         return 2
@@ -103,7 +104,7 @@ def main(args: argparse.Namespace) -> int:
     frame_range = _frame_range(args.frames)
     frames = select_frames(source.frames(0), frame_range)
     if not frames:
-        print(f"levstereo eval: {args.source}: no frame with ground truth in the chosen range", file=sys.stderr)
+        print(f"levstereo eval: {source.name}: no frame with ground truth in the chosen range", file=sys.stderr)
         return 2
 
     panel_rep = args.representations[0]
@@ -128,9 +129,10 @@ def main(args: argparse.Namespace) -> int:
             print(f"levstereo eval: offset sweep skipped: {exc}", file=sys.stderr)
         offsets_mod.write_csv(out / "offsets.csv", sweep_rows)
         if sweep_rows:
-            offsets_mod.plot(out / "offsets.png", sweep_rows, title=f"{Path(args.source).name} — {rep}")
+            offsets_mod.plot(out / "offsets.png", sweep_rows,
+                             title=f"{', '.join(Path(p).name for p in args.source)} — {rep}")
     summary = {
-        "source": str(args.source), "backbone": args.backbone, "frames": len(frames), "seeds": args.seeds,
+        "sources": [str(p) for p in args.source], "backbone": args.backbone, "frames": len(frames), "seeds": args.seeds,
         "skipped_requests": {f"{r}/{m}": n for (r, m), n in grid.skipped.items() if n},
         "panels": [str(p) for p in written],
     }

@@ -43,7 +43,7 @@ class PanelCollector:
         for idx, frame in sorted(self._frames.items()):
             gt = frame.gt
             top = float(gt[gt > 0].max()) if np.any(gt > 0) else 1.0
-            left = self.source.window("left", frame.t_d, self.base_config)
+            left = (frame.source or self.source).window("left", frame.t_d, self.base_config)
             tiles = [("events (left)", event_image(left, self.source.height, self.source.width))]
             if frame.hints is not None:
                 tiles.append((f"LiDAR hints ({frame.hints.num_hints} px)",

@@ -56,8 +56,9 @@ def evaluate_cell(source: FrameSource, frames: Sequence[EvalFrame], representati
         config = replace(base_config, method=pipeline_method(method), representation=representation, seed=seed)
         pipeline = FusionPipeline(config, source.height, source.width, backbone)
         for frame in frames:
-            left = source.window("left", frame.t_d, config)
-            right = source.window("right", frame.t_d, config)
+            frame_source = frame.source or source
+            left = frame_source.window("left", frame.t_d, config)
+            right = frame_source.window("right", frame.t_d, config)
             try:
                 result = pipeline.run(left, right, frame.hints, frame.t_d)
             except RequestRejected:

@@ -8,7 +8,7 @@ made for the sweep therefore carries GT frames at ``t_z + offset`` for each offs
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator, Protocol, Sequence
 
 import numpy as np
@@ -24,6 +24,7 @@ class EvalFrame:
     t_d: int  # ns
     gt: np.ndarray  # (H, W) float32 disparity, 0 = no ground truth
     hints: object | None  # levstereo_core.geometry.HintMap or None
+    source: object | None = None  # the FrameSource whose events belong to this frame (set by MultiSource)
 
 
 class FrameSource(Protocol):
@@ -139,6 +140,12 @@ class SequenceSource:
         return self.sequence.rectify(side, raw)
 
 
+def open_sources(paths) -> FrameSource:
+    """One source for one path, a :class:`MultiSource` for several."""
+    sources = [open_source(p) for p in paths]
+    return sources[0] if len(sources) == 1 else MultiSource(sources)
+
+
 def open_source(path) -> FrameSource:
     """A frame source for a bag, a DSEC sequence folder or an M3ED sequence folder / ``*_data.h5``."""
     from pathlib import Path
@@ -157,3 +164,44 @@ def open_source(path) -> FrameSource:
         seq = M3edSequence(path) if path.is_file() else M3edSequence.from_folder(path)
         return SequenceSource(str(path), seq, seq.calibration, offset_hints=True)
     return bag_source(path)
+
+
+@dataclass
+class MultiSource:
+    """Several recordings of one sensor size evaluated as one set: frames are numbered consecutively and metrics
+    average over all frames of all sequences, as the official protocol does (``average_by='image'``)."""
+
+    sources: Sequence[object]
+
+    def __post_init__(self) -> None:
+        if not self.sources:
+            raise SourceError("no source given")
+        sizes = {(s.height, s.width) for s in self.sources}
+        if len(sizes) != 1:
+            raise SourceError(f"sources differ in sensor size: {sorted(sizes)}")
+
+    @property
+    def name(self) -> str:
+        return " + ".join(s.name for s in self.sources)
+
+    @property
+    def calibration(self) -> StereoCalibration:
+        return self.sources[0].calibration
+
+    @property
+    def height(self) -> int:
+        return self.sources[0].height
+
+    @property
+    def width(self) -> int:
+        return self.sources[0].width
+
+    def frames(self, offset_ns: int = 0) -> Iterator[EvalFrame]:
+        index = 0
+        for src in self.sources:
+            for frame in src.frames(offset_ns):
+                yield replace(frame, index=index, source=src)
+                index += 1
+
+    def window(self, side: str, t_d: int, config: FusionConfig) -> Events:
+        raise SourceError("MultiSource.window needs the frame: use frame.source.window(...)")
