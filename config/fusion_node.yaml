@@ -20,8 +20,8 @@ fusion_node:
     scan_wait_ms: 0.0
     # refuse a t_d more than this ahead of the newest packet of either stream
     max_lead_ms: 1000.0
-    # pending requests; when full the oldest is refused (inference cannot keep up)
-    request_queue: 4
+    # pending requests; when full the oldest is refused (inference cannot keep up), so the lag stays bounded by about (request_queue + 1) inference times
+    request_queue: 2
     # stamps stepping back by more than this reset the histories
     time_jump_threshold_ns: 1000000000
     # rectify events with the camera infos' K, D, R, P (identity maps skipped)
@@ -33,7 +33,7 @@ fusion_node:
     # subscription queue of each event topic
     event_queue_depth: 500
     # packets per camera waiting for the ingest thread; beyond, best-effort streams drop the oldest (counted), reliable streams hold the publisher back
-    inbox_capacity: 4000
+    inbox_capacity: 1000
     # packets per camera decoded together when ingestion is behind
     ingest_batch: 64
     # period of /diagnostics

@@ -161,7 +161,7 @@ def bench_latency(quick: bool, log_dir: Path, domain: int) -> dict:
         peer.close()
 
 
-def bench_realtime(quick: bool, log_dir: Path, domain: int) -> dict:
+def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict | None = None) -> dict:
     import psutil
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from stereo_msgs.msg import DisparityImage
@@ -193,7 +193,8 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int) -> dict:
         for side, ev in (("left", left[:per_packet]), ("right", right[:per_packet])):
             ev = Events(x=ev.x, y=ev.y, t=ev.t - ev.t[0], p=ev.p)
             templates[side].append(PacketTemplate(enc[side].encode(ev)))
-    node = NodeProcess("fusion_node", domain, log_dir, node_name="fusion_realtime", params={"fusion.method": "bth"})
+    node = NodeProcess("fusion_node", domain, log_dir, node_name="fusion_realtime",
+                       params={"fusion.method": "bth", **(extra_params or {})})
     proc = psutil.Process(node.proc.pid)
     peak_rss = 0
     try:
@@ -253,12 +254,19 @@ def main(argv=None) -> int:
     parser.add_argument("scenario", choices=("latency", "realtime"))
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--log-dir", default=None)
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="extra fusion_node parameter for the realtime scenario (YAML value)")
     args = parser.parse_args(argv)
     log_dir = Path(args.log_dir or Path(os.environ.get("TMPDIR", "/tmp")) / f"levstereo_bench_{os.getpid()}")
     log_dir.mkdir(parents=True, exist_ok=True)
     domain = int(os.environ.get("ROS_DOMAIN_ID", 0)) or (60 + os.getpid() % 30)
-    fn = bench_latency if args.scenario == "latency" else bench_realtime
-    result = fn(args.quick, log_dir, domain)
+    import yaml
+
+    extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in args.param)}
+    if args.scenario == "latency":
+        result = bench_latency(args.quick, log_dir, domain)
+    else:
+        result = bench_realtime(args.quick, log_dir, domain, extra)
     print(json.dumps(result), flush=True)
     return 0
 

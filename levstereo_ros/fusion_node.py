@@ -81,7 +81,8 @@ class FusionNodeConfig:
     scan_wait_ms: float = param(0.0, "a request also waits at most this long (wall) for a scan at or after t_d, so "
                                 "that the latest scan at or before t_d is known (0: use what has arrived)")
     max_lead_ms: float = param(1000.0, "refuse a t_d more than this ahead of the newest packet of either stream")
-    request_queue: int = param(4, "pending requests; when full the oldest is refused (inference cannot keep up)")
+    request_queue: int = param(2, "pending requests; when full the oldest is refused (inference cannot keep up), "
+                               "so the lag stays bounded by about (request_queue + 1) inference times")
     time_jump_threshold_ns: int = param(1_000_000_000, "stamps stepping back by more than this reset the histories")
     rectify_events: bool = param(True, "rectify events with the camera infos' K, D, R, P (identity maps skipped)")
     scan_buffer: int = param(16, "LiDAR scans kept to pick the latest at or before t_d")
@@ -89,7 +90,7 @@ class FusionNodeConfig:
                                     "infos, LiDAR): best_effort = sensor data, matches any publisher; reliable = "
                                     "lossless from a reliable publisher (replay_node)", choices=qos.STREAM_RELIABILITY)
     event_queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "subscription queue of each event topic")
-    inbox_capacity: int = param(4000, "packets per camera waiting for the ingest thread; beyond, best-effort "
+    inbox_capacity: int = param(1000, "packets per camera waiting for the ingest thread; beyond, best-effort "
                                 "streams drop the oldest (counted), reliable streams hold the publisher back")
     ingest_batch: int = param(64, "packets per camera decoded together when ingestion is behind")
     diagnostics_period_s: float = param(1.0, "period of /diagnostics")
@@ -528,8 +529,8 @@ class FusionNode(Node):
 
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
-        if now <= 0:
-            return  # use_sim_time and no /clock yet
+        if now <= 0 or not self._ready.is_set():
+            return  # use_sim_time and no /clock yet, or still warming up (requests would only pile up)
         self._enqueue(now, "timer")
 
     def _on_request(self, msg: Header) -> None:
@@ -573,6 +574,8 @@ class FusionNode(Node):
             try:
                 self._serve(t_d, source, wall)
             except Exception as exc:  # one bad request must never stop the service
+                if self._stop.is_set() or not self.context.ok():
+                    break  # shutting down: the publishers are gone
                 self.counters.add("inference_errors")
                 self.log.error(f"request t_d = {t_d} failed: {exc!r}")
 

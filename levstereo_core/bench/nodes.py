@@ -11,12 +11,18 @@ import os
 import subprocess
 import sys
 
+from pathlib import Path
+
 from levstereo_core.bench.timing import BenchResult
+
+SHM_PROFILE = Path(__file__).resolve().parents[2] / "config" / "fastdds_shm.xml"
 
 
 def _run(scenario: str, quick: bool, timeout_s: float) -> dict:
     cmd = [sys.executable, "-m", "levstereo_ros.benchmark", scenario] + (["--quick"] if quick else [])
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    if "FASTRTPS_DEFAULT_PROFILES_FILE" not in env and SHM_PROFILE.exists():
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(SHM_PROFILE)  # 64 MiB shared memory (see the profile)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     if proc.returncode != 0 or not lines:
@@ -36,8 +42,8 @@ def run(quick: bool) -> list[BenchResult]:
     results.append(BenchResult("fusion_node request->publish latency p99", lat["p99_ms"], "ms", target=400.0,
                                note=note))
     rt = _run("realtime", quick, 900)
-    note = (f"2 x 5 Mev/s, 1 ms packets, {rt['duration_s']:.0f} s, {rt['disparities']} disparities at the "
-            f"10 Hz timer")
+    note = (f"2 x 5 Mev/s, 1 ms packets, {rt['duration_s']:.0f} s, {rt['disparities']} disparities from the "
+            f"10 Hz timer, Fast DDS 64 MiB shared memory")
     results.append(BenchResult("real-time replay: request lag, first third (median)", rt["lag_first_third_ms"],
                                "ms", note=note))
     results.append(BenchResult("real-time replay: request lag, last third (median)", rt["lag_last_third_ms"],
