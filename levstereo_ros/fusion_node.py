@@ -268,7 +268,7 @@ class FusionNode(Node):
                                      callback_group=lidar)
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, qos.tf_static_qos(),
                                      callback_group=misc)
-        self.create_subscription(Header, "disparity/request", self._on_request, qos.result_qos(20),
+        self.create_subscription(Header, "disparity/request", self._on_request, qos.request_qos(),
                                  callback_group=misc)
         self._pub_disp = self.create_publisher(DisparityImage, "disparity", qos.result_qos(10))
         self._pub_image = self.create_publisher(Image, "disparity/image", qos.result_qos(10))

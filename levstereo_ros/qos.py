@@ -33,6 +33,13 @@ def result_qos(depth: int = 10) -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
+def request_qos() -> QoSProfile:
+    """Disparity requests: reliable, keep all — a request is never dropped because the node was busy (each is
+    answered or refused with a reason; the request queue bounds what is kept past the subscription)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 def stream_publisher_qos(depth: int = EVENT_QUEUE_DEPTH) -> QoSProfile:
     """What replay publishes streams with: reliable (matches best-effort and reliable subscribers), keep last
     ``depth`` — or keep all for ``depth`` 0 (lossless: a reliable reader that falls behind slows the publisher)."""
@@ -73,5 +80,5 @@ def clock_qos() -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
-__all__ = ["sensor_qos", "event_qos", "stream_qos", "STREAM_RELIABILITY", "result_qos", "stream_publisher_qos", "tf_static_qos", "latched_qos",
+__all__ = ["request_qos", "sensor_qos", "event_qos", "stream_qos", "STREAM_RELIABILITY", "result_qos", "stream_publisher_qos", "tf_static_qos", "latched_qos",
            "clock_qos", "qos_profile_sensor_data", "EVENT_QUEUE_DEPTH"]
