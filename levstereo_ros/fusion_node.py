@@ -183,8 +183,7 @@ def _make_rectifier(msg):
         return None
     from levstereo_core.rectify import EventRectifier
 
-    return EventRectifier.from_camera_info(arrays["K"], arrays["D"], arrays["R"], arrays["P"], arrays["width"],
-                                           arrays["height"], distortion_model=arrays["distortion_model"])
+    return EventRectifier.from_camera_info_msg(msg)
 
 
 class _Camera:
@@ -195,6 +194,7 @@ class _Camera:
         self.stream = PacketStream(side, time_jump_threshold_ns=jump_threshold_ns)
         self.history = EventHistory(history_config)
         self.rectifier = None
+        self.rectify_error = ""  # set when the camera info cannot rectify: events are refused, not used raw
         self.watermark_ns: int | None = None  # newest packet stamp / event time seen (ROS time)
         self.events_since = 0
         self.packets_since = 0
@@ -391,7 +391,9 @@ class FusionNode(Node):
             self.counters.add(f"packets_{side}", run.packets + run.refused)
             if run.refused:
                 self.counters.add("packets_refused", run.refused)
-            if run.packets:
+            if run.packets and cam.rectify_error:
+                self._problem("unrectifiable_packets", cam.rectify_error + "; packets dropped", run.packets)
+            elif run.packets:
                 self._store(side, cam, run)
 
     def _store(self, side: str, cam, run) -> None:
@@ -445,7 +447,14 @@ class FusionNode(Node):
                 self._problem("bad_camera_info", f"camera info pair refused: {exc}")
                 return
             if old is None or _camera_info_changed(old, msg):
-                self._cams[side].rectifier = _make_rectifier(msg) if self.cfg.rectify_events else None
+                cam = self._cams[side]
+                cam.rectify_error = ""
+                try:
+                    cam.rectifier = _make_rectifier(msg) if self.cfg.rectify_events else None
+                except (ValueError, TypeError) as exc:  # e.g. an unsupported distortion model
+                    cam.rectifier = None
+                    cam.rectify_error = f"{side} camera info cannot rectify events: {exc}"
+                    self._problem("bad_camera_info", cam.rectify_error + "; its events are dropped")
             if not changed:
                 return
             calib = self._projector.calibration

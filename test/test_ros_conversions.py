@@ -92,3 +92,24 @@ def test_static_transform_chain_and_rectification():
     info.r = [float(v) for v in R.reshape(-1)]
     T = rectified_extrinsic(np.eye(4), info)
     assert np.allclose(T[:3, :3], R)
+
+
+def test_rectifier_from_camera_info_only_when_needed():
+    """Rectified camera infos (D = 0, R = I, K = P[:, :3]) need no per-event map; distorted ones get the core's."""
+    from levstereo_core.calibration import StereoCalibration
+    from levstereo_core.events import Events
+    from levstereo_ros.conversions import make_camera_info
+    from levstereo_ros.fusion_node import _make_rectifier
+
+    calib = StereoCalibration.from_focal_baseline(64, 48, 50.0, 0.5, cx=32.0, cy=24.0)
+    info = make_camera_info(calib, "left", frame_id="left")
+    assert _make_rectifier(info) is None
+    info.d = [-0.2, 0.05, 0.0, 0.0, 0.0]
+    rect = _make_rectifier(info)
+    ev = Events(x=[32, 0, 63], y=[24, 0, 47], t=[1, 2, 3], p=[1, 0, 1])
+    out = rect.rectify(ev)
+    # the principal point stays put; barrel distortion pushes the corners out of the rectified image
+    assert len(out) == 1 and (int(out.x[0]), int(out.y[0]), int(out.t[0]), int(out.p[0])) == (32, 24, 1, 1)
+    info.distortion_model = "no_such_model"
+    with pytest.raises(ValueError, match="no_such_model"):
+        _make_rectifier(info)
