@@ -185,8 +185,13 @@ def as_byte_array(payload) -> np.ndarray:
         return np.frombuffer(payload, dtype=np.uint8)
     except TypeError:
         pass
+    except BufferError:  # a non-contiguous memoryview: copy its bytes
+        return np.frombuffer(payload.tobytes(), dtype=np.uint8)
     if isinstance(payload, (list, tuple)):
-        arr = np.asarray(payload)
+        try:
+            arr = np.asarray(payload)
+        except (ValueError, TypeError, OverflowError):  # ragged or mixed nesting
+            raise CodecError("a payload list must hold integers 0..255") from None
         if arr.size == 0:
             return np.empty(0, np.uint8)
         if arr.ndim == 1 and np.issubdtype(arr.dtype, np.integer) and arr.min() >= 0 and arr.max() <= 255:

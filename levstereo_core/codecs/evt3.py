@@ -369,7 +369,7 @@ class Evt3Decoder:
             trig = (_NO_TRIGGERS.t, _NO_TRIGGERS.edge, _NO_TRIGGERS.id)
         counters = np.zeros(N_COUNTERS, np.int64)
         use_limit = limit is not None
-        lim = np.int64(min(limit, 2**63 - 1)) if use_limit else np.int64(0)
+        lim = np.int64(max(-2**63, min(limit, 2**63 - 1))) if use_limit else np.int64(0)
         n = nt = 0
         status = stop = 0
         stats = self.stats
