@@ -37,6 +37,9 @@ DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 
 
+MAX_POINT_STEP = 2**31 - 1  # numpy's largest structured itemsize (sensor_msgs allows uint32)
+
+
 class PointCloudError(ValueError):
     """A PointCloud2 layout is malformed or lacks a required field; the message says which."""
 
@@ -77,12 +80,16 @@ class PointCloud:
 def _field_of(f: Any) -> PointField:
     if isinstance(f, PointField):
         return f
-    if isinstance(f, dict):
-        return PointField(str(f["name"]), int(f["offset"]), int(f["datatype"]), int(f.get("count", 1)))
-    if isinstance(f, (tuple, list)):
-        name, offset, datatype, *rest = f
-        return PointField(str(name), int(offset), int(datatype), int(rest[0]) if rest else 1)
-    return PointField(str(f.name), int(f.offset), int(f.datatype), int(getattr(f, "count", 1)))
+    try:
+        if isinstance(f, dict):
+            return PointField(str(f["name"]), int(f["offset"]), int(f["datatype"]), int(f.get("count", 1)))
+        if isinstance(f, (tuple, list)):
+            name, offset, datatype, *rest = f
+            return PointField(str(name), int(offset), int(datatype), int(rest[0]) if rest else 1)
+        return PointField(str(f.name), int(f.offset), int(f.datatype), int(getattr(f, "count", 1)))
+    except (KeyError, AttributeError, TypeError, ValueError, OverflowError) as exc:
+        raise PointCloudError(f"malformed PointField {f!r}: needs name, offset, datatype (and count) "
+                              f"({type(exc).__name__}: {exc})") from None
 
 
 def _structured_dtype(fields: Sequence[PointField], point_step: int, is_bigendian: bool, wanted) -> np.dtype:
@@ -124,10 +131,14 @@ def read_fields(fields: Iterable, data, *, point_step: int, row_step: int | None
         name → native-endian array of shape (height·width,) (or (n, count) for count > 1), in row-major order.
     """
     fields = [_field_of(f) for f in fields]
-    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1).view(np.uint8)
+    try:
+        buf = (np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray)
+               else np.ascontiguousarray(data).reshape(-1).view(np.uint8))
+    except (TypeError, ValueError, BufferError) as exc:
+        raise PointCloudError(f"data must be bytes-like or a numpy array ({type(exc).__name__}: {exc})") from None
     point_step = int(point_step)
-    if point_step <= 0:
-        raise PointCloudError(f"point_step must be positive, got {point_step}")
+    if not 0 < point_step <= MAX_POINT_STEP:
+        raise PointCloudError(f"point_step must be in 1..{MAX_POINT_STEP} bytes, got {point_step}")
     height = int(height)
     if width is None:
         if height != 1:
@@ -176,6 +187,8 @@ def read_xyz(fields: Iterable, data, *, point_step: int, row_step: int | None = 
     cols = read_fields(fields, data, point_step=point_step, row_step=row_step, height=height, width=width,
                        is_bigendian=is_bigendian, names=("x", "y", "z"))
     for name in ("x", "y", "z"):
+        if name not in cols:  # present in the layout with count 0: it carries no data
+            raise PointCloudError(f"field {name!r} has count 0; expected one value per point")
         if cols[name].ndim != 1:
             raise PointCloudError(f"field {name!r} has count > 1; expected one value per point")
     xyz = np.empty((cols["x"].shape[0], 3), dtype=np.float32)
