@@ -1,5 +1,9 @@
 """numba kernels of the classical matcher: stack quantisation, matching cost, semi-global aggregation, selection.
 
+Only the two big stages (matching cost, aggregation + selection) are parallel: the small ones (statistics,
+quantisation, texture, …) are serial on purpose. On a loaded machine every parallel region waits until the OS
+schedules all its threads, which costs more than these kernels' work.
+
 Data layout (all C-contiguous):
 
 * quantised left stack ``q_left`` (H, C, W) uint8; quantised right stack stored *mirrored in x and padded*,
@@ -49,7 +53,7 @@ def _count_nonfinite(v):
     return n
 
 
-@parallel_kernel
+@kernel
 def channel_statistics(left, right):
     """Joint (both views) mean and standard deviation of each channel, and the number of non-finite values.
 
@@ -61,7 +65,7 @@ def channel_statistics(left, right):
     s1 = np.zeros(n_tasks, np.float64)
     s2 = np.zeros(n_tasks, np.float64)
     bad = np.zeros(n_tasks, np.int64)
-    for task in numba.prange(n_tasks):
+    for task in range(n_tasks):
         view = task // (C * H)
         c = (task // H) % C
         y = task % H
@@ -104,7 +108,7 @@ def channel_statistics(left, right):
     return mean, std, total_bad
 
 
-@parallel_kernel
+@kernel
 def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q_right_mirror):
     """Map each channel to ``round(clip((v − offset_c)·scale_c, 0, levels))`` (uint8), left and mirrored right.
 
@@ -117,7 +121,7 @@ def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q
     C, H, W = left.shape
     top = np.float32(levels)
     zero = np.float32(0.0)
-    for y in numba.prange(H):
+    for y in range(H):
         for c in range(C):
             o = np.float32(offset[c])
             s = np.float32(scale[c])
@@ -133,13 +137,13 @@ def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q
                 qr[j] = 0
 
 
-@parallel_kernel
+@kernel
 def block_mean(stack, factor, out):
     """Mean over ``factor × factor`` blocks of each channel: (C, H, W) float32 → out (C, H // f, W // f)."""
     C, h, w = out.shape
     W = stack.shape[2]
     inv = np.float32(1.0 / (factor * factor))
-    for task in numba.prange(C * h):
+    for task in range(C * h):
         c = task // h
         y = task % h
         col = np.zeros(W, np.float32)  # vertical sums first: contiguous, vectorised
@@ -153,12 +157,12 @@ def block_mean(stack, factor, out):
             out[c, y, x] = acc * inv
 
 
-@parallel_kernel
+@kernel
 def level_histograms(q_left, q_right_mirror, row_step):
     """Per-channel histogram of the quantised values of both views (every ``row_step``-th row): (C, 256) int64."""
     H, C, W = q_left.shape
     hist = np.zeros((C, 256), np.int64)
-    for c in numba.prange(C):
+    for c in range(C):
         h = hist[c]
         for y in range(0, H, row_step):
             ql = q_left[y, c]
@@ -170,7 +174,7 @@ def level_histograms(q_left, q_right_mirror, row_step):
 
 
 # ----------------------------------------------------------------------------------------------- texture
-@parallel_kernel
+@kernel
 def texture_map(q_left, radius, grad, out):
     """Sum over channels of |horizontal| + |vertical| quantised differences, box-summed over the window.
 
@@ -181,7 +185,7 @@ def texture_map(q_left, radius, grad, out):
     out (H, W) float32.
     """
     H, C, W = q_left.shape
-    for y in numba.prange(H):
+    for y in range(H):
         g = grad[y]
         for x in range(W):
             g[x] = 0
@@ -197,7 +201,7 @@ def texture_map(q_left, radius, grad, out):
                     a = q[x]
                     b = qn[x]
                     g[x] += np.int32(max(a, b) - min(a, b))
-    for y in numba.prange(H):
+    for y in range(H):
         y0 = max(0, y - radius)
         y1 = min(H, y + radius + 1)
         col = np.zeros(W, np.int32)
@@ -340,7 +344,7 @@ def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_b
             oldest = (oldest + 1) % n_ring
 
 
-@parallel_kernel
+@kernel
 def apply_cost_penalty(cost, ys, xs, penalty):
     """Add an additive penalty (N, D) float32 at N pixels of the uint8 cost volume, per pixel shifted so its
     minimum is unchanged, then clipped to [0, 255].
@@ -349,7 +353,7 @@ def apply_cost_penalty(cost, ys, xs, penalty):
     cancels in ``L − min L``) nor the winner, so the shift only avoids losing the negative part to the clip.
     """
     D = cost.shape[2]
-    for i in numba.prange(ys.shape[0]):
+    for i in range(ys.shape[0]):
         c = cost[ys[i], xs[i]]
         lo = np.inf
         old_min = np.inf

@@ -4,20 +4,32 @@ Semi-global matching (Hirschmüller 2008) on event stacks of any of the eight re
 
 1. **Per-channel normalisation.** Channel values have any scale and sign (MDES −1/0/+1, signed voxel sums,
    TORE in [0, 1] with empty = 1 …). Each channel c is mapped with the *same* affine map in both views,
-   ``[mean_c − kσ_c, mean_c + kσ_c] → [0, L]`` (mean and σ over both views), and quantised to ``L = ⌊255 / C⌋``
-   levels, so that the sum over channels of a per-channel difference fits in 8 bits. Constant channels drop out.
-2. **Cost.** Σ_c min(|qL_c(x) − qR_c(x − d)|, T) (truncated absolute differences, all channels), box-summed over
-   a (2r+1)² window and scaled to uint8 (0 = perfect, 255 = the worst possible cost).
+   ``[mean_c − kσ_c, mean_c + kσ_c] → [0, L]`` (mean and σ over both views; σ floored at a fraction of the
+   richest channel's, so an almost empty channel is not amplified), quantised to ``L = ⌊255 / C⌋`` levels so
+   that the sum over channels fits in 8 bits. Constant channels drop out.
+2. **Cost.** Σ_c min(|qL_c(x) − qR_c(x − d)|, T) (truncated absolute differences over all channels),
+   box-summed over a (2r+1)² window, scaled to uint8 so that the expected cost of a *random* mismatch is
+   ``mismatch_cost`` (computed from the channels' level histograms): sparse and dense stacks, 1 or 12
+   channels, then give costs of the same meaning, and one set of penalties fits all representations.
 3. **Guided modulation** (when hints are given): at every hinted pixel the cost vector gets the additive
-   Guided penalty of :func:`levstereo_core.guided.guided_cost_penalty` (the same Gaussian as the paper's
-   multiplicative similarity weights, read as a cost: ``λ · (−log w(δ))``).
-4. **Semi-global aggregation** along 8 (or 4) paths with penalties P1 (|Δd| = 1) and P2 (|Δd| > 1).
+   Guided penalty of :func:`levstereo_core.guided.guided_cost_penalty` — the paper's Gaussian weights read as a
+   cost, ``λ · (−log w(δ))`` — and the pixel is trusted (no uniqueness / left–right test: the hint is the
+   evidence).
+4. **Semi-global aggregation** along 4 (default) or 8 paths with penalties P1 (|Δd| = 1) and P2 (|Δd| > 1), as
+   two independent sweeps on two threads (see :mod:`levstereo_core.backbones._sgm`).
 5. **Selection**: winner-takes-all, uniqueness test, parabola sub-pixel refinement, left–right consistency check
-   (right disparities from the same aggregated volume), and invalid (0) where the left window has no texture —
-   event stacks are empty where nothing moves, and such pixels carry nothing to match.
+   (right disparities from the same aggregated volume), and invalid (0) where the left view has no texture
+   within ``content_radius`` — event stacks are empty where nothing moves, and such pixels carry nothing to
+   match ("fails gracefully"); gaps of a few pixels between events are filled by the aggregation.
 
-Runs in numba on all cores (two independent aggregation sweeps), releases the GIL. Output: (H, W) float32
-disparity in pixels, 0 = invalid. Candidates are ``0 … max_disparity − 1``; a disparity of 0 is reported as invalid.
+**Range pruning** (``prune_range``, default on): a 1/4-resolution pass (stacks block-averaged, 48 candidates)
+estimates the scene's disparity range; the full-resolution pass then searches only that range (plus margins,
+and always every hint). Pixels whose disparity lies outside are rejected (a winner on a cut edge), not given a
+wrong value; a scene that spans most of the range is searched in full.
+
+Runs in numba, parallel, releases the GIL. Output: (H, W) float32 disparity in pixels, 0 = invalid. Candidates
+are ``0 … max_disparity − 1``; a disparity of exactly 0 is reported as invalid. Defaults were tuned on frames of
+the project's simulator (seed 1; the benchmark uses other seeds) and on the synthetic shifted stacks of the tests.
 """
 from __future__ import annotations
 
@@ -41,7 +53,7 @@ class StackError(ValueError):
 
 @dataclass(frozen=True)
 class ClassicalConfig:
-    """Parameters of the classical semi-global matcher (defaults tuned on the synthetic benchmark)."""
+    """Parameters of the classical semi-global matcher (defaults tuned on simulator frames, see the module)."""
 
     max_disparity: int = param(192, "number of disparity candidates (0 … max_disparity − 1), as the paper's backbone")
     cost: str = param("sad", "matching cost: sad = truncated absolute differences summed over channels",
@@ -261,7 +273,8 @@ class ClassicalBackbone:
         """``(first disparity, count)`` to search: the full range, or the range seen by a 1/4-resolution pass.
 
         The coarse pass matches block-averaged stacks with ``max_disparity / 4`` candidates; the range spans
-        its confident disparities (0.5 … 99.5 % quantiles, ×4) and every hint, plus a margin of 6 px + 5 %.
+        its confident disparities (0.5 … 99.5 % quantiles, ×4, left border excluded) and every hint, plus a
+        margin of 6 px + 5 %.
         Too little coarse content, or a range near the full one, gives the full range. Pixels whose true
         disparity lies outside are rejected by the selection (winner on a cut edge), not given a wrong value.
         """
@@ -281,7 +294,16 @@ class ClassicalBackbone:
         small_r = np.empty((C, h, w), np.float32)
         _sgm.block_mean(left, f, small_l)
         _sgm.block_mean(right, f, small_r)
-        coarse = self._coarse._match(small_l, small_r, None, 0, d_coarse)
+        # the coarse pass is ~1/64 of the work: serial, so it never waits for a second thread to be scheduled
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            coarse = self._coarse._match(small_l, small_r, None, 0, d_coarse)
+        finally:
+            numba.set_num_threads(threads)
+        # the leftmost columns are left out: where x < d the true match lies outside the right image, and
+        # whatever wins there (often a tiny disparity) says nothing about the scene's range
+        coarse = coarse[:, min(16, w // 8):]
         found = coarse[coarse > 0] * f
         if found.size < max(20, 0.002 * h * w):
             return 0, D
