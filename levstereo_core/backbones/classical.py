@@ -221,7 +221,7 @@ class ClassicalBackbone:
         cfg = self.config
         n_win = (2 * cfg.window_radius + 1) ** 2
         C = ws.q_left.shape[1]
-        hist = _sgm.level_histograms(ws.q_left, ws.q_right_mirror, 4).astype(np.float64)  # a row sample
+        hist = _sgm.level_histograms(ws.q_left, ws.q_right_mirror, 8).astype(np.float64)  # a row sample
         p = hist / np.maximum(hist.sum(axis=1, keepdims=True), 1.0)
         lv = np.arange(256)
         dist = np.minimum(np.abs(lv[:, None] - lv[None, :]), truncation).astype(np.float64)

@@ -17,6 +17,7 @@ views jointly.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
@@ -307,16 +308,20 @@ def simulated_frames(seeds, *, duration_s: float, num_events: int, frames_per_se
 
 
 # ------------------------------------------------------------------------------------------- benchmark
-def _median_ms(fn, repeat: int) -> tuple[float, float]:
-    """Median wall and process-CPU time of ``fn()`` in ms (after one warm-up call)."""
-    fn()
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
+def _interleaved_ms(fns: dict, repeat: int) -> dict:
+    """Median wall and process-CPU time (ms) of each ``fns[name]()``, timed in interleaved rounds (after one
+    warm-up call each), so that a load change on the shared machine hits every contender alike."""
+    for fn in fns.values():
         fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (float(np.median(wall[k]) * 1e3), float(np.median(cpu[k]) * 1e3)) for k in fns}
 
 
 def _stacks(frame: SimulatedFrame, representation: str, height: int, width: int):
@@ -339,11 +344,11 @@ def run(quick: bool = False) -> list[BenchResult]:
     if quick:
         frames = simulated_frames([2], duration_s=0.4, num_events=300_000, frames_per_seed=1)
         reps = ["mdes", "histogram", "tore"]
-        repeat = 3
+        repeat = 5
     else:
         frames = simulated_frames([2, 3], duration_s=0.6, num_events=500_000, frames_per_seed=2)
         reps = ["histogram", "mdes", "concentration", "voxelgrid", "tore", "timesurface", "ergo12", "tencode"]
-        repeat = 7
+        repeat = 15
     if not frames:
         raise RuntimeError("the simulator produced no usable frame (too few events before every GT frame)")
     classical = make_backbone("classical", max_disparity=D)
@@ -365,9 +370,15 @@ def run(quick: bool = False) -> list[BenchResult]:
                 acc_valid[k].add(pred, frame.disparity)
                 density[k].append(prediction_density(pred, frame.disparity))
             if i == 0 and rep in ("mdes", "histogram"):
-                timings[(rep, "classical")] = _median_ms(lambda: classical.predict(left, right), repeat)
-                timings[(rep, "full")] = _median_ms(lambda: full_range.predict(left, right), repeat)
-                timings[(rep, "sgbm")] = _median_ms(lambda: sgbm_predict(sgbm, gray_l, gray_r), repeat)
+                measured = _interleaved_ms({
+                    "classical": lambda: classical.predict(left, right),
+                    "full": lambda: full_range.predict(left, right),
+                    "sgbm": lambda: sgbm_predict(sgbm, gray_l, gray_r),
+                }, repeat)
+                for k, v in measured.items():
+                    timings[(rep, k)] = v
+                timings[(rep, "load")] = os.getloadavg()[0]
+                timings[(rep, "searched")] = classical.last_candidates[1]
     m = {k: a.result()[0] for k, a in acc.items()}
     mv = {k: a.result()[0] for k, a in acc_valid.items()}
     n = acc["classical"].count
@@ -378,8 +389,10 @@ def run(quick: bool = False) -> list[BenchResult]:
         f = timings[(rep, "full")]
         g = timings[(rep, "sgbm")]
         C = STACK_STYLES[rep]
+        load = timings[(rep, "load")]
         out.append(BenchResult(f"classical predict 480x640 D=192, {rep} (C={C})", c[0], "ms", target=300.0,
-                               note=f"process CPU {c[1]:.0f} ms, searched {classical.last_candidates[1]} candidates"))
+                               note=f"process CPU {c[1]:.0f} ms, searched {timings[(rep, 'searched')]} candidates, "
+                                    f"load avg {load:.1f}"))
         out.append(BenchResult(f"classical, full 192-candidate search, {rep}", f[0], "ms", target=300.0,
                                note=f"process CPU {f[1]:.0f} ms"))
         out.append(BenchResult(f"OpenCV StereoSGBM 480x640 D=192, {rep} as 8-bit", g[0], "ms",
