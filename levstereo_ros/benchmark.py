@@ -104,7 +104,7 @@ def _setup(peer, stream_qos):
     return pubs
 
 
-def bench_latency(quick: bool, log_dir: Path, domain: int) -> dict:
+def bench_latency(quick: bool, log_dir: Path, domain: int, extra_params: dict | None = None) -> dict:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Header
     from stereo_msgs.msg import DisparityImage
@@ -121,7 +121,7 @@ def bench_latency(quick: bool, log_dir: Path, domain: int) -> dict:
                                   QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
     pubs = _setup(peer, qos.stream_publisher_qos(0))
     node = NodeProcess("fusion_node", domain, log_dir, node_name="fusion_latency", params={
-        "rate_hz": 0.0, "stream_reliability": "reliable", "fusion.method": "bth"})
+        "rate_hz": 0.0, "stream_reliability": "reliable", "fusion.method": "bth", **(extra_params or {})})
     try:
         node.wait_for_log("ready to serve", 300)
         node.wait_for_log("calibration 640x480", 60)
@@ -201,6 +201,7 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict |
         node.wait_for_log("ready to serve", 300)
         node.wait_for_log("calibration 640x480", 60)
         offset = 123_000_000_000  # ROS time = sensor time + offset
+        cpu0 = sum(proc.cpu_times()[:2])
         start = time.monotonic()
         wall0 = time.time_ns()
         k = 0
@@ -227,6 +228,7 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict |
                 next_rss += 0.2
             time.sleep(0.0005)
         published = k
+        cpu_fraction = (sum(proc.cpu_times()[:2]) - cpu0) / (time.monotonic() - start)
         time.sleep(1.0)
         diag_line = node.log
         node.assert_clean_exit()
@@ -242,7 +244,8 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict |
                 "lag_first_third_ms": float(np.median(first)) if first else float("nan"),
                 "lag_last_third_ms": float(np.median(last)) if last else float("nan"),
                 "lag_p99_ms": float(np.percentile([l for _, l in t_lags], 99)) if t_lags else float("nan"),
-                "packets_lost": lost, "peak_rss_mb": peak_rss / 2**20, "node_summary": summary}
+                "packets_lost": lost, "peak_rss_mb": peak_rss / 2**20, "node_cpu_cores": cpu_fraction,
+                "node_summary": summary}
     finally:
         if node.running():
             node.stop()
@@ -255,7 +258,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--log-dir", default=None)
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="extra fusion_node parameter for the realtime scenario (YAML value)")
+                        help="extra fusion_node parameter (YAML value), e.g. -p inference_nice=0")
     args = parser.parse_args(argv)
     log_dir = Path(args.log_dir or Path(os.environ.get("TMPDIR", "/tmp")) / f"levstereo_bench_{os.getpid()}")
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -264,7 +267,7 @@ def main(argv=None) -> int:
 
     extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in args.param)}
     if args.scenario == "latency":
-        result = bench_latency(args.quick, log_dir, domain)
+        result = bench_latency(args.quick, log_dir, domain, extra)
     else:
         result = bench_realtime(args.quick, log_dir, domain, extra)
     print(json.dumps(result), flush=True)

@@ -99,8 +99,9 @@ class FusionNodeConfig:
     gil_switch_interval_ms: float = param(0.5, "Python's thread switch interval (sys.setswitchinterval): short, so "
                                           "the executor thread taking packets never waits long behind the "
                                           "inference and ingest threads for the interpreter lock")
-    inference_nice: int = param(10, "nice increment of the inference thread (and the numba threads it starts), so "
-                                "that ingestion keeps up when the CPU is short (0: same priority)")
+    inference_nice: int = param(0, "nice increment of the inference thread (and the numba threads it starts): > 0 "
+                                "favours ingestion when the CPU is short, at the cost of request latency "
+                                "(measured here: batched ingestion keeps up at 0, and 10 halves the served rate)")
 
 
 class _Stats:

@@ -7,9 +7,14 @@ wrong instead of raising:
 - unknown encoding, impossible geometry, a size that does not match the camera info → the packet is refused;
 - truncated payloads, unsupported evt3 words, events outside the sensor → decoded as far as possible (the
   decoders skip and count), reported;
-- ``seq`` gaps (lost packets) are counted; ``seq`` going back with the stamp (a restarted driver) or the stamp
-  jumping back by more than ``time_jump_threshold_ns`` (a looping bag, a clock reset) → a *reset*: fresh
-  decoder, and the caller resets the histories;
+- ``seq`` gaps (lost packets) are counted; a packet that turns up later inside a counted gap (reordered in
+  transit) is counted in ``seq_gaps_filled``, so packets really lost = ``seq_gaps`` − ``seq_gaps_filled``;
+- a packet whose ``seq`` and stamp are both behind the newest (reordered or late) is decoded and handed on as
+  late events (mono packets are self-contained) — except in a stateful encoding (evt3), where decoding it out
+  of order would corrupt the decoder's time state: it is dropped and counted;
+- ``seq`` going back while the stamp moves on (a restarted driver counting from 0 again) or the stamp jumping
+  back by more than ``time_jump_threshold_ns`` (a looping bag, a clock reset) → a *reset*: fresh decoder, and
+  the caller resets the histories;
 - a change of encoding or size in a running stream gets a fresh decoder.
 
 Packets are taken in batches (:meth:`PacketStream.accept_batch`): consecutive packets with one decoder form a
@@ -19,6 +24,7 @@ with its stamp for the clock sync.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 from levstereo_core.codecs import CodecError, UnknownEncodingError, make_decoder
@@ -29,6 +35,9 @@ _STAT_PROBLEMS = (  # DecoderStats counter -> (problem key, text)
     ("unsupported_words", "unsupported_words", "{n} evt3 words with an unsupported type code skipped"),
     ("out_of_range", "out_of_range_events", "{n} events outside the {w}x{h} sensor dropped"),
 )
+# encodings whose decoder carries time state from packet to packet: a packet cannot be decoded out of order
+STATEFUL_ENCODINGS = frozenset({"evt3"})
+MISSING_KEPT = 1024  # most recent lost seq numbers remembered, to recognise a packet that was only late
 
 
 @dataclass
@@ -59,6 +68,7 @@ class PacketStream:
         self._key: tuple | None = None
         self._last_seq: int | None = None
         self._last_stamp: int | None = None
+        self._missing: deque[int] = deque(maxlen=MISSING_KEPT)  # seq numbers counted as lost
         self.packets = 0
         self.events = 0
 
@@ -68,6 +78,7 @@ class PacketStream:
         self._key = None
         self._last_seq = None
         self._last_stamp = None
+        self._missing.clear()
 
     # ------------------------------------------------------------------------------------------ checks
     def _reset_reason(self, f) -> str:
@@ -75,24 +86,34 @@ class PacketStream:
         stamp, seq = int(f.stamp_ns), int(f.seq)
         if self._last_stamp is not None and stamp < self._last_stamp - self.time_jump_threshold_ns:
             return f"{self.name}: packet stamp jumped back by {(self._last_stamp - stamp) / 1e9:.3f} s"
+        # A restarted driver counts seq from 0 again while its stamps move on. A packet whose seq and stamp are
+        # both behind the newest one was only reordered or delayed in transit: late, not a restart.
         if self._last_seq is not None and seq < self._last_seq and self._last_stamp is not None \
-                and stamp < self._last_stamp:
-            return f"{self.name}: seq went back from {self._last_seq} to {seq} (restart)"
+                and stamp > self._last_stamp:
+            return f"{self.name}: seq went back from {self._last_seq} to {seq} while the stamps went on (restart)"
         return ""
 
-    def _sequence(self, f, run: Run) -> None:
-        """Sequence / stamp bookkeeping of one packet (a refused packet still arrived: it is no gap)."""
+    def _sequence(self, f, run: Run) -> bool:
+        """Sequence / stamp bookkeeping of one packet (a refused packet still arrived: it is no gap); whether
+        the packet came in order (seq above every seq seen so far)."""
         stamp, seq = int(f.stamp_ns), int(f.seq)
+        in_order = True
         if self._last_seq is not None:
             if seq > self._last_seq + 1:
                 gap = seq - self._last_seq - 1
                 run.problems.append(("seq_gaps", f"{self.name}: {gap} packet(s) lost before seq {seq}", gap))
+                self._missing.extend(range(max(self._last_seq + 1, seq - MISSING_KEPT), seq))
             elif seq <= self._last_seq:
+                in_order = False
                 run.problems.append(("out_of_order_packets",
                                      f"{self.name}: seq {seq} after {self._last_seq} (duplicate or out of order)", 1))
+                if seq in self._missing:  # counted as lost when its successor came: it was only late
+                    self._missing.remove(seq)
+                    run.problems.append(("seq_gaps_filled", f"{self.name}: packet {seq} arrived late", 1))
         if self._last_seq is None or seq > self._last_seq:
             self._last_seq = seq
         self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
+        return in_order
 
     def _refusal(self, f, expected_size) -> tuple[str, str] | None:
         """Why a packet cannot be decoded (None if it can); switches the decoder on a format change."""
@@ -160,7 +181,12 @@ class PacketStream:
                 self._decode(run)  # the packets so far belong to the current decoder
                 runs.append(run)
                 run = Run()
-            self._sequence(f, run)
+            in_order = self._sequence(f, run)
+            if not in_order and f.encoding in STATEFUL_ENCODINGS:
+                run.problems.append(("out_of_order_dropped", f"{self.name}: {f.encoding} packet seq {int(f.seq)} "
+                                     "out of order dropped (a stateful stream decodes only in order)", 1))
+                run.refused += 1
+                continue
             key_before = self._key
             refusal = self._refusal(f, expected_size)
             if refusal is not None:

@@ -37,10 +37,11 @@ def run(quick: bool) -> list[BenchResult]:
         lat = _run("latency", quick, 900)
     except (RuntimeError, subprocess.TimeoutExpired, FileNotFoundError) as exc:
         return [BenchResult("fusion_node benchmarks", float("nan"), "", note=f"could not run: {exc}"[:300])]
-    note = f"classical, BTH, SBN 500k, 640x480, {lat['n']} requests"
+    note = f"classical, BTH, SBN 500k, 640x480, {lat['n']} requests, load average {os.getloadavg()[0]:.1f}"
     results.append(BenchResult("fusion_node request->publish latency p50", lat["p50_ms"], "ms", note=note))
     results.append(BenchResult("fusion_node request->publish latency p99", lat["p99_ms"], "ms", target=400.0,
                                note=note))
+    load = os.getloadavg()
     rt = _run("realtime", quick, 900)
     note = (f"2 x 5 Mev/s, 1 ms packets, {rt['duration_s']:.0f} s, {rt['disparities']} disparities from the "
             f"10 Hz timer, Fast DDS 64 MiB shared memory")
@@ -52,4 +53,7 @@ def run(quick: bool) -> list[BenchResult]:
                                note=f"of {2 * rt['packets_published_per_camera']} published"))
     results.append(BenchResult("real-time replay: fusion_node peak RSS", rt["peak_rss_mb"], "MiB",
                                note="history capacity 4M events per camera"))
+    results.append(BenchResult("real-time replay: fusion_node CPU", rt["node_cpu_cores"], "cores",
+                               note=f"served {rt['disparities']} requests; load average before the run "
+                                    f"{load[0]:.1f} (other processes share the machine)"))
     return results
