@@ -32,12 +32,13 @@ from typing import Iterator, Union
 
 import numpy as np
 
-from levstereo_core.calibration import StereoCalibration
+from levstereo_core.calibration import CalibrationError, StereoCalibration
 from levstereo_core.codecs import CodecError, make_decoder
 from levstereo_core.datasets.records import DisparityFrame, LidarScan
 from levstereo_core.events import Events, concatenate
 from levstereo_core.msgdefs import EVENT_PACKET, LEGACY_EVENT_ARRAY, typestore
 from levstereo_core.bagio import messages as m
+from levstereo_core.bagio.mcap_bounds import McapBoundsError, check_mcap_bounds
 
 __all__ = ["open_recording", "Recording", "CameraEvents", "CalibrationUpdate", "Transforms", "BagReadError",
            "RecordingItem", "OFFSET_PACKETS"]
@@ -135,6 +136,12 @@ class Recording:
         if not self.path.exists():
             raise BagReadError(f"{self.path}: no such bag")
         self.time = time
+        self._reader = None
+        for storage_file in ([self.path] if self.path.suffix == ".mcap" else sorted(self.path.glob("*.mcap"))):
+            try:  # before rosbags allocates whatever a corrupt length field declares
+                check_mcap_bounds(storage_file)
+            except (McapBoundsError, OSError) as exc:
+                raise BagReadError(f"{storage_file}: corrupt or truncated MCAP file: {exc}") from exc
         try:
             self._reader = AnyReader([self.path], default_typestore=typestore())
             self._reader.open()
@@ -163,6 +170,33 @@ class Recording:
     def _connections(self, topics=None):
         return [c for c in self._reader.connections if topics is None or c.topic in topics]
 
+    def _messages(self, topics=None):
+        """``(connection, log time, raw)`` of ``topics`` (all by default) in log-time order.
+
+        A corrupt or truncated storage file surfaces as :class:`BagReadError` naming the bag, not as the storage
+        library's own error (rosbags, sqlite, zstd and struct each raise their own types).
+        """
+        connections = self._connections(topics)
+        if not connections:
+            return  # rosbags reads every connection when given none
+        messages = self._reader.messages(connections=connections)
+        while True:
+            try:
+                item = next(messages)
+            except StopIteration:
+                return
+            except Exception as exc:  # noqa: BLE001 - see the docstring
+                raise BagReadError(f"{self.path}: cannot read the messages (corrupt or truncated bag): "
+                                   f"{type(exc).__name__}: {exc}") from exc
+            yield item
+
+    def _parse(self, topic: str, parse, *args):
+        """``parse(*args)`` of a message builder/parser, its errors named with the bag and topic."""
+        try:
+            return parse(*args)
+        except (m.BagMessageError, CalibrationError) as exc:
+            raise BagReadError(f"{self.path}: {topic}: {exc}") from exc
+
     def _decode(self, connection, raw):
         try:
             return self._reader.deserialize(raw, connection.msgtype)
@@ -190,7 +224,7 @@ class Recording:
         self._primed = {t: 0 for t in self.event_topics}
         used = {t: 0 for t in self.event_topics}
         decoders = {}
-        for conn, _t, raw in self._reader.messages(connections=self._connections(set(self.event_topics))):
+        for conn, _t, raw in self._messages(set(self.event_topics)):
             topic = conn.topic
             if used[topic] >= OFFSET_PACKETS:
                 if all(n >= OFFSET_PACKETS for n in used.values()):
@@ -221,21 +255,21 @@ class Recording:
             tree = _TransformTree()
             cloud_frame = None
             wanted = {t for t, ty in self.topics.items() if ty in (m.CAMERA_INFO, m.TF_MESSAGE)}
-            for conn, _t, raw in self._reader.messages(connections=self._connections(wanted)):
+            for conn, _t, raw in self._messages(wanted):
                 msg = self._decode(conn, raw)
                 if conn.msgtype == m.TF_MESSAGE:
-                    tree.add(m.parse_transforms(msg))
+                    tree.add(self._parse(conn.topic, m.parse_transforms, msg))
                 else:
                     infos.setdefault(_camera_name(conn.topic), msg)
-            for conn, _t, raw in self._reader.messages(connections=self._connections(
-                    {t for t, ty in self.topics.items() if ty == m.POINT_CLOUD2})):
+            for conn, _t, raw in self._messages({t for t, ty in self.topics.items() if ty == m.POINT_CLOUD2}):
                 cloud_frame = self._decode(conn, raw).header.frame_id
                 break
             if "left" in infos and "right" in infos:
                 T = None
                 if cloud_frame is not None:
                     T = tree.lookup(infos["left"].header.frame_id, cloud_frame)
-                self._calibration = m.parse_camera_info_pair(infos["left"], infos["right"], T)
+                self._calibration = self._parse("camera_info", m.parse_camera_info_pair, infos["left"], infos["right"],
+                                                T)
         return self._calibration
 
     def items(self, topics=None) -> Iterator[RecordingItem]:
@@ -248,7 +282,7 @@ class Recording:
         last_pair = None
         tree = _TransformTree()
         gt_index = 0
-        for conn, t_log, raw in self._reader.messages(connections=self._connections(topics)):
+        for conn, t_log, raw in self._messages(topics):
             msgtype = conn.msgtype
             if msgtype in EVENT_TYPES:
                 msg = self._decode(conn, raw)
@@ -267,10 +301,7 @@ class Recording:
                 yield CameraEvents(self.cameras[topic], topic, stamp, int(msg.seq), events)
             elif msgtype == m.POINT_CLOUD2:
                 msg = self._decode(conn, raw)
-                try:
-                    cols = m.parse_point_cloud(msg)
-                except m.BagMessageError as exc:
-                    raise BagReadError(f"{self.path}: {conn.topic}: {exc}") from exc
+                cols = self._parse(conn.topic, m.parse_point_cloud, msg)
                 yield LidarScan(t_ns=m.stamp_ns(msg.header), xyz=cols["xyz"], intensity=cols["intensity"],
                                 ring=cols["ring"], time=cols["time"], source=conn.topic)
             elif msgtype == m.CAMERA_INFO:
@@ -282,18 +313,18 @@ class Recording:
                     if key != last_pair:
                         last_pair = key
                         yield CalibrationUpdate(m.stamp_ns(msg.header),
-                                                m.parse_camera_info_pair(infos["left"], infos["right"],
-                                                                         self._lidar_extrinsic(tree, infos)))
+                                                self._parse(conn.topic, m.parse_camera_info_pair, infos["left"],
+                                                            infos["right"], self._lidar_extrinsic(tree, infos)))
             elif msgtype == m.IMAGE:
                 msg = self._decode(conn, raw)
                 if msg.encoding != "32FC1":
                     continue  # not a disparity map
                 yield DisparityFrame(index=gt_index, t_ns=m.stamp_ns(msg.header),
-                                     disparity=m.parse_disparity_image(msg))
+                                     disparity=self._parse(conn.topic, m.parse_disparity_image, msg))
                 gt_index += 1
             elif msgtype == m.TF_MESSAGE:
                 msg = self._decode(conn, raw)
-                transforms = m.parse_transforms(msg)
+                transforms = self._parse(conn.topic, m.parse_transforms, msg)
                 tree.add(transforms)
                 yield Transforms(t_log, conn.topic, transforms)
 
