@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -218,6 +218,7 @@ class FusionNode(Node):
         if self.cfg.gil_switch_interval_ms > 0:
             sys.setswitchinterval(self.cfg.gil_switch_interval_ms / 1e3)
 
+        self.backbone_config = self._backbone_config_for_fusion(self.backbone_config)
         self.backbone = make_backbone(self.cfg.backbone, **to_mapping(self.backbone_config))
         self._state = threading.RLock()  # histories, calibration, pipeline, scans
         self._cams = {side: _Camera(side, self.history_config, self.cfg.time_jump_threshold_ns)
@@ -289,6 +290,20 @@ class FusionNode(Node):
         self._ingester.start()
         self.log.info(f"fusion {as_dict(self.fusion_config)}; backbone {self.cfg.backbone}; "
                       f"hints from {self.cfg.hints_source}; timer {self.cfg.rate_hz} Hz")
+
+    def _backbone_config_for_fusion(self, config):
+        """secff's input representation and its in-network fusion follow fusion.representation and
+        fusion.method (as ``levstereo eval`` builds it): guided / concat / guided_concat change the network."""
+        if self.cfg.backbone != "secff":
+            return config
+        method = self.fusion_config.method
+        wanted = {"representation": self.fusion_config.representation,
+                  "fusion": method if method in ("guided", "concat", "guided_concat") else "none"}
+        current = to_mapping(config)
+        changed = {k: v for k, v in wanted.items() if current[k] != v}
+        if changed:
+            self.log.info(f"secff parameters follow the fusion settings: {changed}")
+        return replace(config, **wanted)
 
     def _vsh_for_pipeline(self):
         """Untouched vsh.* parameters let the pipeline pick the protocol's value range for the representation
