@@ -25,9 +25,10 @@ import numpy as np
 from ..calibration import StereoCalibration
 from ..events import Events
 from .errors import DatasetFormatError, first_existing, h5_dataset, open_h5, read_slice, require_file
-from .eventfile import DSEC_EVENTS_LAYOUT, NS_PER_US, MsIndexedEvents
+from .eventfile import DSEC_EVENTS_LAYOUT, MAX_ABS_US, NS_PER_US, MsIndexedEvents
 from ..geometry import HintMap, disparity_to_points
 from ..pointcloud import PointCloudError, read_fields
+from .poses import is_rigid, is_rotation
 from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
 from .rectify import rectified_coordinates, rectify_events
 
@@ -58,14 +59,25 @@ def read_yaml(path: Path, what: str) -> dict:
     """A YAML mapping from ``path``; a missing file or a syntax error is a :class:`DatasetFormatError`."""
     import yaml
 
-    require_file(path, what)
+    text = read_text(path, what)
     try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
         raise DatasetFormatError(path, None, f"not valid YAML ({exc})") from None
     if not isinstance(doc, dict):
         raise DatasetFormatError(path, None, "expected a YAML mapping at the top level")
     return doc
+
+
+def read_text(path: Path, what: str) -> str:
+    """The UTF-8 text of a file; a missing file or bytes that are not text are a :class:`DatasetFormatError`."""
+    require_file(path, what)
+    try:
+        return Path(path).read_text()
+    except UnicodeDecodeError as exc:
+        raise DatasetFormatError(path, None, f"not a text file ({exc})") from None
+    except OSError as exc:
+        raise DatasetFormatError(path, None, f"cannot be read ({exc})") from None
 
 
 def yaml_value(doc: dict, dotted_key: str, path: Path):
@@ -85,7 +97,7 @@ def yaml_matrix(doc: dict, dotted_key: str, path: Path, shape: tuple[int, ...]) 
     value = yaml_value(doc, dotted_key, path)
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise DatasetFormatError(path, dotted_key, f"expected numbers of shape {shape}, got {value!r}") from None
     if arr.shape != shape:
         raise DatasetFormatError(path, dotted_key, f"expected shape {shape}, got {arr.shape}")
@@ -94,16 +106,34 @@ def yaml_matrix(doc: dict, dotted_key: str, path: Path, shape: tuple[int, ...]) 
     return arr
 
 
+def _checked_us(value: int, path: Path, lineno: int, text: str) -> int:
+    if not -MAX_ABS_US <= value <= MAX_ABS_US:
+        raise DatasetFormatError(path, f"line {lineno}", f"timestamp {text!r} µs is out of range (|t| must be at most "
+                                 f"{MAX_ABS_US} µs to fit int64 nanoseconds)")
+    return value
+
+
+def yaml_vector(doc: dict, dotted_key: str, path: Path) -> np.ndarray:
+    """A finite numeric list of any length (e.g. distortion coefficients) from a YAML key, float64."""
+    value = yaml_value(doc, dotted_key, path)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise DatasetFormatError(path, dotted_key, f"expected a list of numbers, got {value!r}") from None
+    if arr.ndim != 1 or not np.all(np.isfinite(arr)):
+        raise DatasetFormatError(path, dotted_key, f"expected a list of finite numbers, got {value!r}")
+    return arr
+
+
 def read_timestamps_us(path: Path, what: str = "GT timestamps") -> np.ndarray:
     """One integer µs time per line (blank lines ignored), strictly increasing; int64."""
-    require_file(path, what)
     values = []
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path, what).splitlines(), start=1):
         s = line.strip()
         if not s:
             continue
         try:
-            values.append(int(s))
+            value = int(s)
         except ValueError:
             try:
                 f = float(s)
@@ -111,7 +141,8 @@ def read_timestamps_us(path: Path, what: str = "GT timestamps") -> np.ndarray:
                 raise DatasetFormatError(path, f"line {lineno}", f"not an integer timestamp: {s!r}") from None
             if not f.is_integer():
                 raise DatasetFormatError(path, f"line {lineno}", f"not an integer timestamp: {s!r}")
-            values.append(int(f))
+            value = int(f)
+        values.append(_checked_us(value, path, lineno, s))
     ts = np.asarray(values, dtype=np.int64)
     if ts.size > 1 and bool(np.any(ts[1:] <= ts[:-1])):
         i = int(np.flatnonzero(ts[1:] <= ts[:-1])[0])
@@ -121,9 +152,8 @@ def read_timestamps_us(path: Path, what: str = "GT timestamps") -> np.ndarray:
 
 def read_float_lines(path: Path, what: str) -> np.ndarray:
     """One float per line (blank lines ignored); float64."""
-    require_file(path, what)
     values = []
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path, what).splitlines(), start=1):
         s = line.strip()
         if not s:
             continue
@@ -136,9 +166,8 @@ def read_float_lines(path: Path, what: str) -> np.ndarray:
 
 def read_test_split_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """The test split's ``<seq>.csv``: ``#`` header, then ``timestamp_us, file_index`` rows → (µs int64, index)."""
-    require_file(path, "test-split evaluation timestamps")
     ts, idx = [], []
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path, "test-split evaluation timestamps").splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
@@ -146,11 +175,50 @@ def read_test_split_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
         if len(parts) != 2:
             raise DatasetFormatError(path, f"line {lineno}", f"expected 'timestamp_us, file_index', got {s!r}")
         try:
-            ts.append(int(parts[0]))
-            idx.append(int(parts[1]))
+            t_us, index = int(parts[0]), int(parts[1])
         except ValueError:
             raise DatasetFormatError(path, f"line {lineno}", f"non-integer field in {s!r}") from None
+        ts.append(_checked_us(t_us, path, lineno, parts[0]))
+        if not 0 <= index < 2**63:
+            raise DatasetFormatError(path, f"line {lineno}", f"file index {parts[1]!r} is out of range")
+        idx.append(index)
     return np.asarray(ts, np.int64), np.asarray(idx, np.int64)
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def check_png_layout(data: bytes, path: Path, width: int, height: int) -> None:
+    """Refuse a PNG whose chunk lengths overrun the file or whose header is not a ``width``×``height``
+    single-channel 16-bit image, before a decoder allocates what a corrupt length or size field claims
+    (OpenCV allocates a chunk's declared length: one flipped bit asks for gigabytes)."""
+    if data[:8] != PNG_SIGNATURE:
+        raise DatasetFormatError(path, None, "not a PNG file (bad signature)")
+    pos, first = 8, True
+    while pos < len(data):
+        if pos + 12 > len(data):
+            raise DatasetFormatError(path, None, f"truncated PNG chunk at byte {pos}")
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        if pos + 12 + length > len(data):
+            raise DatasetFormatError(path, None, f"PNG chunk {kind!r} at byte {pos} declares {length} bytes, past "
+                                     f"the end of the {len(data)}-byte file")
+        if first:
+            if kind != b"IHDR" or length != 13:
+                raise DatasetFormatError(path, None, "PNG does not start with an IHDR chunk")
+            w, h = int.from_bytes(data[pos + 8:pos + 12], "big"), int.from_bytes(data[pos + 12:pos + 16], "big")
+            depth, color = data[pos + 16], data[pos + 17]
+            if (w, h) != (width, height):
+                raise DatasetFormatError(path, None, f"expected {width}x{height}, got {w}x{h} (PNG header)")
+            if depth != 16 or color != 0:
+                raise DatasetFormatError(path, None, f"expected a single-channel 16-bit PNG, the header says bit "
+                                         f"depth {depth}, colour type {color}")
+            first = False
+        pos += 12 + length
+        if kind == b"IEND":
+            break
+    if first:
+        raise DatasetFormatError(path, None, "PNG has no IHDR chunk")
 
 
 def read_disparity_png(path: Path, width: int = WIDTH, height: int = HEIGHT,
@@ -159,7 +227,12 @@ def read_disparity_png(path: Path, width: int = WIDTH, height: int = HEIGHT,
     import cv2
 
     require_file(path, "disparity PNG")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise DatasetFormatError(path, None, f"cannot be read ({exc})") from None
+    check_png_layout(data, path, width, height)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DatasetFormatError(path, None, "not a readable PNG image")
     if img.dtype != np.uint16 or img.ndim != 2:
@@ -182,15 +255,30 @@ def _embed(R: np.ndarray) -> np.ndarray:
     return T
 
 
-def lidar_to_camrect0(cam_to_cam: dict, T_lidar_camRect1: np.ndarray, path: Path) -> np.ndarray:
+def _rigid(T: np.ndarray, path: Path, key: str) -> np.ndarray:
+    if not is_rigid(T):
+        raise DatasetFormatError(path, key, "not a rigid transform (rotation block must be orthonormal, last row "
+                                 "0 0 0 1)")
+    return T
+
+
+def _rotation(R: np.ndarray, path: Path, key: str) -> np.ndarray:
+    if not is_rotation(R):
+        raise DatasetFormatError(path, key, "not a rotation matrix (orthonormal, determinant +1)")
+    return R
+
+
+def lidar_to_camrect0(cam_to_cam: dict, T_lidar_camRect1: np.ndarray, path: Path,
+                      cam_to_lidar_path: Path | None = None) -> np.ndarray:
     """4x4 transform LiDAR → rectified left event camera (camRect0).
 
     ``T_camRect0←lidar = R_rect0 · T_10⁻¹ · R_rect1ᵀ · T_lidar_camRect1⁻¹``: LiDAR → camRect1 → cam1 → cam0 →
     camRect0 (``T_XY`` maps camY points into camX; ``R_rectX`` rotates camX into camRectX).
     """
-    T_10 = yaml_matrix(cam_to_cam, "extrinsics.T_10", path, (4, 4))
-    R_rect0 = yaml_matrix(cam_to_cam, "extrinsics.R_rect0", path, (3, 3))
-    R_rect1 = yaml_matrix(cam_to_cam, "extrinsics.R_rect1", path, (3, 3))
+    T_10 = _rigid(yaml_matrix(cam_to_cam, "extrinsics.T_10", path, (4, 4)), path, "extrinsics.T_10")
+    R_rect0 = _rotation(yaml_matrix(cam_to_cam, "extrinsics.R_rect0", path, (3, 3)), path, "extrinsics.R_rect0")
+    R_rect1 = _rotation(yaml_matrix(cam_to_cam, "extrinsics.R_rect1", path, (3, 3)), path, "extrinsics.R_rect1")
+    _rigid(T_lidar_camRect1, cam_to_lidar_path or path, "T_lidar_camRect1")
     return _embed(R_rect0) @ np.linalg.inv(T_10) @ _embed(R_rect1.T) @ np.linalg.inv(T_lidar_camRect1)
 
 
@@ -216,7 +304,7 @@ def calibration_from_files(cam_to_cam_path: Path, cam_to_lidar_path: Path | None
     if cam_to_lidar_path is not None:
         cam_to_lidar = read_yaml(cam_to_lidar_path, "calibration/cam_to_lidar.yaml")
         T_l_c1 = yaml_matrix(cam_to_lidar, "T_lidar_camRect1", cam_to_lidar_path, (4, 4))
-        T = lidar_to_camrect0(cam_to_cam, T_l_c1, cam_to_cam_path)
+        T = lidar_to_camrect0(cam_to_cam, T_l_c1, cam_to_cam_path, cam_to_lidar_path)
     from ..calibration import CalibrationError
 
     try:
@@ -336,7 +424,7 @@ class DsecSequence:
         doc, path = self._cam_to_cam, self._cam_to_cam_path
         cam = CAMERA_OF_SIDE[side]
         fx, fy, cx, cy = yaml_matrix(doc, f"intrinsics.{cam}.camera_matrix", path, (4,))
-        D = np.asarray(yaml_value(doc, f"intrinsics.{cam}.distortion_coeffs", path), np.float64).ravel()
+        D = yaml_vector(doc, f"intrinsics.{cam}.distortion_coeffs", path)
         model_name = yaml_value(doc, f"intrinsics.{cam}.distortion_model", path)
         try:
             model = ros_distortion_model(str(model_name))

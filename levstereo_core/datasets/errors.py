@@ -12,6 +12,12 @@ from typing import Iterable
 import numpy as np
 
 
+# bounds on what a chunked HDF5 dataset may declare relative to what it stores (see h5_dataset)
+MAX_EXPANSION = 4096
+MIN_CHECKED_BYTES = 1 << 20
+MAX_CHUNK_BYTES = 256 << 20
+
+
 class DatasetFormatError(ValueError):
     """A dataset file is missing, unreadable, or does not match the documented layout.
 
@@ -71,11 +77,21 @@ def h5_dataset(h5, key: str, *, kinds: str, ndim: int | None = None, shape_tail:
     import h5py
 
     path = Path(h5.filename)
-    if key not in h5:
-        if optional:
-            return None
-        raise DatasetFormatError(path, key, "missing dataset")
-    obj = h5[key]
+    try:  # a corrupt object header or link table fails inside HDF5 with KeyError/RuntimeError/OSError/ValueError
+        if key not in h5:
+            if optional:
+                return None
+            raise DatasetFormatError(path, key, "missing dataset")
+        obj = h5[key]
+        stored = None
+        if isinstance(obj, h5py.Dataset):
+            _ = obj.dtype, obj.shape
+            if obj.chunks is not None:
+                stored = obj.id.get_storage_size()
+    except (KeyError, RuntimeError, OSError, ValueError, TypeError) as exc:
+        if isinstance(exc, DatasetFormatError):
+            raise
+        raise DatasetFormatError(path, key, f"cannot be opened (corrupt HDF5 metadata: {exc})") from None
     if not isinstance(obj, h5py.Dataset):
         raise DatasetFormatError(path, key, f"expected a dataset, found a {type(obj).__name__}")
     if obj.dtype.kind not in kinds:
@@ -85,6 +101,17 @@ def h5_dataset(h5, key: str, *, kinds: str, ndim: int | None = None, shape_tail:
     if shape_tail is not None and tuple(obj.shape[-len(shape_tail):]) != tuple(shape_tail):
         raise DatasetFormatError(path, key, f"expected shape (..., {', '.join(map(str, shape_tail))}), "
                                  f"found {obj.shape}")
+    if stored is not None:
+        # HDF5 checks a contiguous dataset's size against the file, but a chunked one (extendible) may declare any
+        # shape: its missing chunks read as fill values, so a corrupt dimension would make a full read allocate
+        # (and fill) gigabytes. Real data never expands more than MAX_EXPANSION times from its stored chunks.
+        chunk_bytes = int(np.prod(obj.chunks)) * obj.dtype.itemsize
+        if chunk_bytes > MAX_CHUNK_BYTES:
+            raise DatasetFormatError(path, key, f"chunks of {obj.chunks} ({chunk_bytes} bytes) exceed "
+                                     f"{MAX_CHUNK_BYTES} bytes (corrupt layout)")
+        if obj.nbytes > max(MIN_CHECKED_BYTES, MAX_EXPANSION * stored):
+            raise DatasetFormatError(path, key, f"declares shape {obj.shape} ({obj.nbytes} bytes) but stores only "
+                                     f"{stored} bytes (corrupt dimensions)")
     return obj
 
 

@@ -22,6 +22,7 @@ from .errors import DatasetFormatError, h5_dataset, read_slice
 
 NS_PER_US = 1000
 US_PER_MS = 1000
+MAX_ABS_US = (2**63 - 1) // NS_PER_US  # µs times that int64 nanoseconds can hold
 
 
 def ns_to_us_ceil(t_ns: int) -> int:
@@ -76,6 +77,8 @@ class MsIndexedEvents:
         self._check_ms_index(n)
         self.n = int(n)
         self.t_offset_us = int(t_offset_us)
+        if abs(self.t_offset_us) > MAX_ABS_US:
+            raise DatasetFormatError(self._path, None, f"time offset {self.t_offset_us} µs does not fit int64 nanoseconds")
         self.width = int(width)
         self.height = int(height)
 
@@ -182,6 +185,11 @@ class MsIndexedEvents:
                 i = int(back[0])
                 raise DatasetFormatError(self._path, lay.t, f"time decreases at index {lo + i + 1} "
                                          f"({t[i]} -> {t[i + 1]} µs)")
+        if t.size:  # sorted: the ends bound every time, which must stay inside int64 ns
+            first, last = int(t[0]) + self.t_offset_us, int(t[-1]) + self.t_offset_us
+            if first < -MAX_ABS_US or last > MAX_ABS_US:
+                raise DatasetFormatError(self._path, lay.t, f"times {first}..{last} µs (with the offset) do not fit "
+                                         "int64 nanoseconds")
 
     def time_window(self, t_start_ns: int, t_end_ns: int) -> Events:
         """SBT: the events with ``t_start_ns <= t < t_end_ns`` (what DSEC's ``EventSlicer.get_events`` returns)."""
@@ -201,8 +209,10 @@ class MsIndexedEvents:
         """Dataset-clock time (ns) of event ``i``."""
         if not 0 <= i < self.n:
             raise IndexError(f"event index {i} outside 0..{self.n - 1}")
-        t = int(read_slice(self._t, slice(i, i + 1))[0])
-        return (t + self.t_offset_us) * NS_PER_US
+        t = int(read_slice(self._t, slice(i, i + 1))[0]) + self.t_offset_us
+        if abs(t) > MAX_ABS_US:
+            raise DatasetFormatError(self._path, self._layout.t, f"time {t} µs of event {i} does not fit int64 nanoseconds")
+        return t * NS_PER_US
 
     def time_range_ns(self) -> tuple[int, int] | None:
         """(first, last) event time in ns, or None for an empty stream."""

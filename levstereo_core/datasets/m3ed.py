@@ -35,12 +35,13 @@ from ..events import Events
 from ..geometry import HintMap, lidar_to_disparity, project_scan
 from .errors import DatasetFormatError, h5_dataset, open_h5, read_slice, require_file
 from .eventfile import NS_PER_US, MsIndexedEvents, m3ed_events_layout
-from .poses import pose_at
+from .poses import is_rigid, pose_at
 from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
 from .rectify import forward_rectify_map, rectified_coordinates, rectify_events
 
 SIDES = ("left", "right")
 WIDTH, HEIGHT = 1280, 720  # real Prophesee EVK4 size; the reader takes the size from calib/resolution
+MAX_SENSOR_SIDE = 2048  # EVT 3.0, the format M3ED was recorded in, addresses x and y with 11 bits
 
 # Official offsets (official_code_spec §6.4): round(((i/10)^2.2)·100 ms) for i = 2, 4, 6, 8, 10.
 PAPER_LIDAR_OFFSETS_NS = (2_899_000, 13_321_000, 32_504_000, 61_207_000, 100_000_000)
@@ -100,7 +101,11 @@ def read_camera_calib(h5, group: str) -> M3edCamera:
     intr = read_slice(h5_dataset(h5, f"{g}/intrinsics", kinds="fiu", ndim=1), ()).astype(np.float64)
     if intr.shape != (4,):
         raise DatasetFormatError(path, f"{g}/intrinsics", f"expected [fx, fy, cx, cy], got shape {intr.shape}")
+    if not np.all(np.isfinite(intr)) or intr[0] <= 0 or intr[1] <= 0:
+        raise DatasetFormatError(path, f"{g}/intrinsics", f"expected finite [fx, fy, cx, cy] with fx, fy > 0, got {intr}")
     D = read_slice(h5_dataset(h5, f"{g}/distortion_coeffs", kinds="fiu", ndim=1), ()).astype(np.float64)
+    if not np.all(np.isfinite(D)):
+        raise DatasetFormatError(path, f"{g}/distortion_coeffs", f"contains non-finite values: {D}")
     model = _scalar_str(h5, f"{g}/distortion_model")
     if model not in ("radtan", "equidistant"):
         raise DatasetFormatError(path, f"{g}/distortion_model", f"unsupported model {model!r} (radtan, equidistant)")
@@ -110,10 +115,13 @@ def read_camera_calib(h5, group: str) -> M3edCamera:
     if cam_model != "pinhole":
         raise DatasetFormatError(path, f"{g}/camera_model", f"expected 'pinhole', got {cam_model!r}")
     res = read_slice(h5_dataset(h5, f"{g}/resolution", kinds="iuf", ndim=1), ())
-    if res.shape != (2,) or np.any(res <= 0):
-        raise DatasetFormatError(path, f"{g}/resolution", f"expected [width, height], got {res}")
+    # the maps and rays computed from it are width × height: refuse sizes no event camera has
+    if (res.shape != (2,) or not np.all(np.isfinite(res)) or np.any(res != np.round(res)) or np.any(res < 1)
+            or np.any(res > MAX_SENSOR_SIDE)):
+        raise DatasetFormatError(path, f"{g}/resolution", f"expected [width, height], integers in 1..{MAX_SENSOR_SIDE}, "
+                                 f"got {res}")
     T = read_slice(h5_dataset(h5, f"{g}/T_to_prophesee_left", kinds="f", ndim=2, shape_tail=(4, 4)), ())
-    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.all(np.isfinite(T)):
+    if not is_rigid(T):
         raise DatasetFormatError(path, f"{g}/T_to_prophesee_left", "not a homogeneous rigid transform")
     fx, fy, cx, cy = intr
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
@@ -259,12 +267,18 @@ class M3edSequence:
         if self.has_ouster:
             T = read_slice(h5_dataset(h5, "ouster/calib/T_to_prophesee_left", kinds="f", ndim=2,
                                       shape_tail=(4, 4)), ())
+            if not is_rigid(T):
+                raise DatasetFormatError(self.data_path, "ouster/calib/T_to_prophesee_left",
+                                         "not a homogeneous rigid transform")
             self.T_camera_lidar_raw = T.astype(np.float64)
             self._ouster_metadata = self._read_ouster_metadata()
             alts = self._ouster_metadata.get("beam_altitude_angles")
             if alts is not None:
-                alts = np.asarray(alts, np.float64)
-                if alts.ndim != 1 or alts.size < 2:
+                try:
+                    alts = np.asarray(alts, np.float64)
+                except (TypeError, ValueError, OverflowError):
+                    alts = np.empty(0)
+                if alts.ndim != 1 or alts.size < 2 or not np.all(np.isfinite(alts)):
                     raise DatasetFormatError(self.data_path, "ouster/metadata",
                                              "beam_altitude_angles must be a list of beam elevations")
                 self.beam_altitudes_deg = alts
@@ -290,10 +304,10 @@ class M3edSequence:
             return {}
         raw = read_slice(ds, ())
         raw = raw.item() if isinstance(raw, np.ndarray) else raw
-        text = raw.decode() if isinstance(raw, bytes) else str(raw)
         try:
+            text = raw.decode() if isinstance(raw, bytes) else str(raw)
             doc = json.loads(text)
-        except json.JSONDecodeError as exc:
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise DatasetFormatError(self.data_path, "ouster/metadata", f"not valid JSON ({exc})") from None
         if not isinstance(doc, dict):
             raise DatasetFormatError(self.data_path, "ouster/metadata", "expected a JSON object")
@@ -321,6 +335,9 @@ class M3edSequence:
             if ds.shape[0] != g:
                 raise DatasetFormatError(self.depth_gt_path, key, f"has {ds.shape[0]} poses for {g} times")
         self._Ln_T_L0 = read_slice(gt["Ln_T_L0"], ()).astype(np.float64)
+        bad = [k for k, T in enumerate(self._Ln_T_L0) if not is_rigid(T)]
+        if bad:
+            raise DatasetFormatError(self.depth_gt_path, "Ln_T_L0", f"pose {bad[0]} is not a rigid transform")
         self._depth = h5_dataset(gt, "depth/prophesee/left", kinds="f", ndim=3, optional=True)
         if self._depth is not None and self._depth.shape != (g, self.height, self.width):
             raise DatasetFormatError(self.depth_gt_path, "depth/prophesee/left",

@@ -10,6 +10,20 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 
+def is_rotation(R: np.ndarray, atol: float = 1e-3) -> bool:
+    """Whether a 3x3 matrix is a finite rotation (orthonormal within ``atol``, determinant +1)."""
+    R = np.asarray(R)
+    return (R.shape == (3, 3) and bool(np.all(np.isfinite(R))) and bool(np.allclose(R @ R.T, np.eye(3), atol=atol))
+            and bool(np.linalg.det(R) > 0))
+
+
+def is_rigid(T: np.ndarray, atol: float = 1e-3) -> bool:
+    """Whether a 4x4 matrix is a finite homogeneous rigid transform (rotation block, last row 0 0 0 1)."""
+    T = np.asarray(T)
+    return (T.shape == (4, 4) and bool(np.all(np.isfinite(T))) and bool(np.allclose(T[3], [0, 0, 0, 1]))
+            and is_rotation(T[:3, :3], atol))
+
+
 def interpolate_se3(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray:
     """The 4x4 pose a fraction ``alpha`` of the way from ``T0`` to ``T1`` (any real ``alpha``)."""
     R0, R1 = T0[:3, :3], T1[:3, :3]
