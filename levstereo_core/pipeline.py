@@ -27,6 +27,14 @@ FUSION_METHODS = ("none", "bth", "bth_single", "vsh", "guided", "concat", "guide
 EVENT_METHODS = ("bth", "bth_single")  # act on the raw streams
 STACK_METHODS = ("vsh",)  # act on the stacks
 BACKBONE_METHODS = ("guided", "concat", "guided_concat")  # hints go into the backbone
+
+
+def network_fusion(method: str) -> str:
+    """The in-network fusion a learned backbone must be built with for a fusion method: guided / concat /
+    guided_concat change the network; every other method feeds it plain stacks."""
+    return method if method in BACKBONE_METHODS else "none"
+
+
 REPRESENTATION_NAMES = ("histogram", "mdes", "concentration", "voxelgrid", "tore", "timesurface", "ergo12", "tencode")
 
 

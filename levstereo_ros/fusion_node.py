@@ -42,7 +42,8 @@ from levstereo_core.events import Events
 from levstereo_core.geometry import HintMap
 from levstereo_core.hallucination import BTHConfig, VSHConfig
 from levstereo_core.history import EventHistory, HistoryConfig
-from levstereo_core.pipeline import FusionConfig, FusionPipeline, RequestRejected, ScanBuffer, window_from_history
+from levstereo_core.pipeline import (FusionConfig, FusionPipeline, RequestRejected, ScanBuffer, network_fusion,
+                                     window_from_history)
 from levstereo_core.timesync import ClockSync, TimeSyncConfig
 from levstereo_ros import qos
 from levstereo_core.visualize import colorize_disparity
@@ -298,7 +299,7 @@ class FusionNode(Node):
             return config
         method = self.fusion_config.method
         wanted = {"representation": self.fusion_config.representation,
-                  "fusion": method if method in ("guided", "concat", "guided_concat") else "none"}
+                  "fusion": network_fusion(method)}
         current = to_mapping(config)
         changed = {k: v for k, v in wanted.items() if current[k] != v}
         if changed:

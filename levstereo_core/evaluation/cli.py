@@ -14,10 +14,11 @@ from pathlib import Path
 
 from levstereo_core.evaluation import offsets as offsets_mod
 from levstereo_core.evaluation.panels import PanelCollector
-from levstereo_core.evaluation.runner import DEFAULT_METHODS, LEARNED_ONLY_METHODS, evaluate_grid, select_frames
+from levstereo_core.evaluation.runner import (DEFAULT_METHODS, LEARNED_ONLY_METHODS, evaluate_grid,
+                                              pipeline_method, select_frames)
 from levstereo_core.evaluation.sources import SourceError, open_sources
 from levstereo_core.evaluation.tables import to_csv, to_markdown
-from levstereo_core.pipeline import FusionConfig, REPRESENTATION_NAMES
+from levstereo_core.pipeline import REPRESENTATION_NAMES, FusionConfig, network_fusion
 
 DEFAULT_OFFSETS_MS = (3, 13, 32, 61, 100)
 OFFSET_METHODS = ("baseline", "guided", "vsh", "bth", "bth_single")  # baseline: the no-LiDAR reference
@@ -67,7 +68,7 @@ def backbone_factory(args):
     cache: dict = {}
 
     def make(representation: str, method: str):
-        fusion = {"guided": "guided", "concat": "concat", "guided_concat": "guided_concat"}.get(method, "none")
+        fusion = network_fusion(pipeline_method(method))
         checkpoint = args.checkpoint
         if args.checkpoint_dir:
             checkpoint = str(Path(args.checkpoint_dir) / f"{representation}.pth")

@@ -16,20 +16,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from levstereo_core.config import ConfigError, field_specs, param
-from levstereo_core.pipeline import REPRESENTATION_NAMES
+from levstereo_core.pipeline import REPRESENTATION_NAMES, network_fusion  # noqa: F401 (re-exported)
 
 TRAIN_FUSIONS = ("none", "guided", "concat", "guided_concat", "vsh", "bth", "bth_single")
 """Fusion strategies applied during training. ``bth`` / ``bth_single`` act on the event streams inside the data
 loader, ``vsh`` on the stacks, ``guided`` / ``concat`` / ``guided_concat`` inside the network (which is built with
 the matching LiDAR hooks)."""
 
-NETWORK_FUSIONS = {"guided": "guided", "concat": "concat", "guided_concat": "guided_concat"}
-"""Training fusion → the ``fusion`` of the secff network (every other strategy trains a plain network)."""
-
-
-def network_fusion(fusion: str) -> str:
-    """The secff network's ``fusion`` setting for a training fusion strategy."""
-    return NETWORK_FUSIONS.get(fusion, "none")
 
 
 def size_multiple(representation: str) -> int:
