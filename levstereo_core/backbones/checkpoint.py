@@ -94,14 +94,19 @@ def _numpy_dtype_classes() -> list:
     return sorted(classes, key=lambda c: c.__name__)
 
 
-def _plain(obj: Any) -> Any:
+MAX_CONFIG_DEPTH = 100  # real configs nest < 10 deep; the unpickler builds any depth without recursing
+
+
+def _plain(obj: Any, depth: int = 0) -> Any:
     """Recursively turn mappings / namespaces / sequences from the pickle into plain Python containers."""
+    if depth > MAX_CONFIG_DEPTH:
+        raise CheckpointError(f"the stored configuration nests deeper than {MAX_CONFIG_DEPTH} levels")
     if isinstance(obj, Mapping):
-        return {k: _plain(v) for k, v in obj.items()}
+        return {k: _plain(v, depth + 1) for k, v in obj.items()}
     if isinstance(obj, PickledNamespace):
-        return {k: _plain(v) for k, v in vars(obj).items()}
+        return {k: _plain(v, depth + 1) for k, v in vars(obj).items()}
     if isinstance(obj, (list, tuple)):
-        return type(obj)(_plain(v) for v in obj)
+        return type(obj)(_plain(v, depth + 1) for v in obj)
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
@@ -179,10 +184,62 @@ def _unpickler_reason(exc: Exception) -> str:
     return " ".join(specific) or type(exc).__name__
 
 
+def _check_zip_entries(path: Path) -> None:
+    """torch.save writes every entry uncompressed: refuse compressed entries (a small file inflating to gigabytes)
+    and sizes past the end of the file before torch allocates what the archive declares."""
+    size = path.stat().st_size
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise CheckpointError(f"{path}: entry {info.filename!r} is compressed; torch checkpoints store "
+                                      "their entries uncompressed")
+            if info.file_size != info.compress_size or info.header_offset + info.file_size > size:
+                raise CheckpointError(f"{path}: entry {info.filename!r} declares {info.file_size} bytes, more than "
+                                      f"the {size}-byte file holds")
+
+
+# a pre-1.6 (legacy, non-zip) torch file starts with its magic number pickled at protocol 2
+LEGACY_MAGIC = pickle.dumps(torch.serialization.MAGIC_NUMBER, protocol=2)
+
+
+def _check_legacy_sizes(path: Path) -> None:
+    """Legacy (pre-1.6, non-zip) files: torch allocates every storage at the size the pickle declares before it
+    reads the bytes. A dry run with meta storages (no allocation, no data read) gives the declared total, which a
+    genuine file holds in full. Files without the legacy magic are left to torch, which rejects them at once."""
+    with path.open("rb") as f:
+        if f.read(len(LEGACY_MAGIC)) != LEGACY_MAGIC:
+            return
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    with torch.serialization.safe_globals(_safe_globals()), FakeTensorMode():
+        obj = torch.load(path, weights_only=True)
+    declared = {}
+    stack = [obj]
+    while stack:  # iterative: the unpickler builds arbitrarily deep containers
+        item = stack.pop()
+        if isinstance(item, torch.Tensor):
+            storage = item.untyped_storage()
+            declared[id(storage)] = storage.nbytes()
+        elif isinstance(item, Mapping):
+            stack.extend(item.values())
+        elif isinstance(item, (list, tuple)):
+            stack.extend(item)
+    total, size = sum(declared.values()), path.stat().st_size
+    if total > size:
+        raise CheckpointError(f"{path}: the pickle declares {total} bytes of tensor data, but the file holds only "
+                              f"{size} bytes (corrupt or truncated)")
+
+
 def _read(path: Path, map_location) -> Any:
     try:
+        if zipfile.is_zipfile(path):
+            _check_zip_entries(path)
+        else:
+            _check_legacy_sizes(path)
         with torch.serialization.safe_globals(_safe_globals()):
             return torch.load(path, map_location=map_location, weights_only=True)
+    except CheckpointError:
+        raise
     except pickle.UnpicklingError as exc:
         names = ""
         if zipfile.is_zipfile(path):
@@ -195,9 +252,10 @@ def _read(path: Path, map_location) -> Any:
             except Exception:  # noqa: BLE001 - the scan is only for the message
                 pass
         raise CheckpointError(f"{path}: refusing to unpickle this checkpoint.{names} ({_unpickler_reason(exc)})") from None
-    except (RuntimeError, EOFError, OSError, ValueError, KeyError, TypeError, AttributeError,
-            zipfile.BadZipFile, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # noqa: BLE001 - the weights-only unpickler fails on corrupt bytes with IndexError,
+        # struct.error, AssertionError … as well as RuntimeError/EOFError: all mean the same to the caller
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (corrupt, truncated or not a torch file: "
+                              f"{type(exc).__name__}: {exc})") from None
 
 
 def _extract_state_dict(obj: Any, path: Path) -> tuple["OrderedDict[str, torch.Tensor]", Any]:
@@ -254,9 +312,12 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     obj = _read(path, map_location)
     state, container = _extract_state_dict(obj, path)
     top = obj if isinstance(obj, Mapping) and container is not obj else {}
-    config = _plain(top.get("cfg")) if top.get("cfg") is not None else None
-    args = _plain(top.get("args")) if top.get("args") is not None else None
-    levstereo = _plain(top.get("levstereo")) if isinstance(top.get("levstereo"), Mapping) else None
+    try:
+        config = _plain(top.get("cfg")) if top.get("cfg") is not None else None
+        args = _plain(top.get("args")) if top.get("args") is not None else None
+        levstereo = _plain(top.get("levstereo")) if isinstance(top.get("levstereo"), Mapping) else None
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
     if config is not None and not isinstance(config, dict):
         config = {"value": config}
     if args is not None and not isinstance(args, dict):
