@@ -10,15 +10,20 @@ Data layout (all C-contiguous):
   ``q_right_mirror`` (H, C, W + D) uint8 with ``q_right_mirror[y, c, W−1−x] = q_right[y, c, x]``, so that the right
   pixels ``x − d`` seen by the candidates ``d = 0 … D−1`` of a left pixel ``x`` are one contiguous, increasing
   slice ``[W−1−x, W−1−x+D)`` — the inner loops over ``d`` then vectorise;
-* cost volume ``cost`` (H, W, D) uint8 (0 = perfect match, 255 = worst);
-* aggregated cost ``total`` (H, W, D) uint16, the sum over all paths.
+* cost volume ``cost`` (H, W, D) uint8 (0 = perfect match, 255 = worst) for the candidates
+  ``d_offset … d_offset + D − 1`` (D ≤ max_disparity when the range is pruned);
+* half-aggregated cost ``total`` (H, W, D) uint16: the paths of one sweep, written by that sweep.
 
 Aggregation runs as two independent sweeps (the two numba threads): the *forward* sweep goes top→bottom and
-carries the paths left→right, top→bottom and the two top diagonals; the *backward* sweep goes bottom→top with the
-mirrored paths. Each sweep first covers its own half of the image (writing ``total``), then the other half
-(adding to what the other sweep wrote), so every element of ``total`` is written once and updated once, and the
-work splits evenly over two threads with no locking. Path costs are uint16: they stay below
+carries the paths left→right and top→bottom (8 paths: also the two top diagonals); the *backward* sweep goes
+bottom→top with the mirrored paths. Each sweep first covers its own half of the image (writing ``total``), then
+the other half, where it adds what the other sweep wrote, and — the row now complete — selects that row's
+disparities at once (winner, uniqueness, sub-pixel, left–right check), so the complete volume is never stored
+and the work splits evenly over two threads with no locking. Path costs are uint16: they stay below
 ``255 + P2`` because the previous minimum is subtracted at every step (Hirschmüller 2008).
+
+Hot loops index arrays directly (no per-pixel slices, whose reference counting costs more than the arithmetic)
+and keep one reduction per loop (LLVM vectorises those, 16 × uint16 lanes).
 """
 from __future__ import annotations
 

@@ -366,11 +366,15 @@ class ClassicalBackbone:
         C, H, W = left.shape
         hint_map = self._check_hints(hints, (H, W))
         with self._lock:
+            threads = numba.get_num_threads()  # per calling thread in numba: restored for the caller
             if cfg.num_threads:
                 numba.set_num_threads(min(cfg.num_threads, numba.config.NUMBA_NUM_THREADS))
-            first, count = self._candidate_range(left, right, hint_map)
-            self.last_candidates = (first, count)
-            return self._match(left, right, hint_map, first, count)
+            try:
+                first, count = self._candidate_range(left, right, hint_map)
+                self.last_candidates = (first, count)
+                return self._match(left, right, hint_map, first, count)
+            finally:
+                numba.set_num_threads(threads)
 
     def __repr__(self) -> str:
         return f"ClassicalBackbone({self.config})"
