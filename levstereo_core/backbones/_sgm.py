@@ -411,9 +411,8 @@ def _select_row(row, best_left, valid, d_offset, d_full, uniqueness, lr_toleranc
     """Winner-takes-all of one row (W, D) uint16 into out (W,) float32 (0 = invalid), given the row's minima
     (:func:`_row_winners`); see :func:`select_disparity`.
 
-    Per pixel: the winner (first candidate at the minimum) and the first and last candidates that fail the
-    uniqueness margin (``cost · (100 − u)/100 < best``): the match is unique iff those all lie within one
-    candidate of the winner.
+    Per pixel: the winner (first candidate at the minimum); the match is unique iff every candidate within the
+    uniqueness margin (``cost · (100 − u)/100 < best``) lies within one candidate of the winner.
     """
     W, D = row.shape
     ratio = 100.0 / (100.0 - uniqueness)
@@ -428,24 +427,26 @@ def _select_row(row, best_left, valid, d_offset, d_full, uniqueness, lr_toleranc
         best = best_left[x]
         # r · (100 − u)/100 < best  ⇔  r < best · 100/(100 − u)  ⇔  r < ceil(best · 100/(100 − u)) (r integer)
         thr = np.uint16(min(np.ceil(np.float64(best) * ratio), 65535.0))
-        # three separate masked reductions: LLVM vectorises each, but not the three in one loop
+        # one reduction per loop: LLVM vectorises each, but not several in one loop
         first = np.uint16(0xFFFF)
         for d in range(D):
             first = min(first, np.uint16(d) if row[x, d] == best else np.uint16(0xFFFF))
-        q_lo = np.uint16(0xFFFF)
-        q_hi = np.uint16(0)
-        if uniqueness > 0 and checked:
-            for d in range(D):
-                q_lo = min(q_lo, np.uint16(d) if row[x, d] < thr else np.uint16(0xFFFF))
-            for d in range(D):
-                q_hi = max(q_hi, np.uint16(d) if row[x, d] < thr else np.uint16(0))
         bd = np.int64(first)
         if d_offset + bd > x:  # the right pixel would lie outside the image
             continue
         if (bd == 0 and open_low) or (bd == D - 1 and open_high):
             continue
-        if uniqueness > 0 and checked and best > 0 and (np.int64(q_lo) < bd - 1 or np.int64(q_hi) > bd + 1):
-            continue
+        if uniqueness > 0 and checked and best > 0:
+            # unique iff every candidate under the margin is the winner or next to it: count them all
+            # (a vectorised sum) and compare with the count among d − 1, d, d + 1
+            n_under = 0
+            for d in range(D):
+                n_under += row[x, d] < thr
+            n_near = 0
+            for d in range(max(bd - 1, 0), min(bd + 2, D)):
+                n_near += row[x, d] < thr
+            if n_under != n_near:
+                continue
         disp = np.float64(d_offset + bd)
         if subpixel and 0 < bd < D - 1:
             cm = np.float64(row[x, bd - 1])
