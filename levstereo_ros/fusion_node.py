@@ -214,6 +214,7 @@ class FusionNode(Node):
         self.backbone_config = declare_and_read(self, self.cfg.backbone, backbone_config_type(self.cfg.backbone))
         self.hints_config = declare_and_read(self, "hints", HintsConfig)
         self.counters = Counters()
+        self._reasons: dict[str, str] = {}  # newest text of each problem: /diagnostics reports it with the count
         self.throttle = Throttle(self.cfg.warn_period_s)
         self.log = self.get_logger()
         if self.cfg.gil_switch_interval_ms > 0:
@@ -318,8 +319,9 @@ class FusionNode(Node):
 
     # ------------------------------------------------------------------------------------------- helpers
     def _problem(self, key: str, text: str, amount: int = 1) -> None:
-        """Count a problem and log it (throttled per key)."""
+        """Count a problem and log it (throttled per key); /diagnostics names it with its newest text."""
         self.counters.add(key, amount)
+        self._reasons[key] = text
         if self.throttle(key):
             suppressed = self.throttle.suppressed.pop(key, 0)
             self.log.warning(text + (f" ({suppressed} similar suppressed)" if suppressed else ""))
@@ -339,6 +341,7 @@ class FusionNode(Node):
             dropped = len(self._requests)
             self._requests.clear()
         self.counters.add("time_resets")
+        self._reasons["time_resets"] = f"histories reset: {reason}"
         if dropped:
             self.counters.add("requests_refused", dropped)
         self.log.warning(f"histories reset: {reason}")
@@ -438,7 +441,8 @@ class FusionNode(Node):
                             other.watermark_ns = None
                     self._scans.clear()
                     self.counters.add("time_resets")
-                    self.log.warning(f"histories reset: {side} events went back in time")
+                    self._reasons["time_resets"] = f"histories reset: {side} events went back in time"
+                    self.log.warning(self._reasons["time_resets"])
             after = _history_counts(cam.history)
             cam.watermark_ns = newest if cam.watermark_ns is None else max(cam.watermark_ns, newest)
             cam.events_since += len(events)
@@ -603,7 +607,8 @@ class FusionNode(Node):
                 if self._stop.is_set() or not self.context.ok():
                     break  # shutting down: the publishers are gone
                 self.counters.add("inference_errors")
-                self.log.error(f"request t_d = {t_d} failed: {exc!r}")
+                self._reasons["inference_errors"] = f"request t_d = {t_d} failed: {exc!r}"
+                self.log.error(self._reasons["inference_errors"])
 
     def _warm_up(self) -> None:
         t0 = time.perf_counter()
@@ -724,11 +729,13 @@ class FusionNode(Node):
                        ("last_scan_age_ms", "nan" if age is None else f"{age / 1e6:.1f}")]
         for key in sorted(counters):
             values.append((key, str(counters[key])))
-        for key in ("unknown_encoding", "truncated_payload", "resolution_mismatch", "seq_gaps", "bad_clouds",
-                    "non_finite_points", "non_finite_hints", "unsupported_words", "decode_errors", "fallbacks",
-                    "requests_refused", "time_resets", "inference_errors"):
+        # every problem counted since the last report (each key _problem counts, resets, errors), with its reason
+        reasons = dict(self._reasons)
+        for key in sorted(set(reasons) | {"requests_refused", "time_resets", "inference_errors", "bad_clouds"}):
             if counters.get(key, 0) > self._last_counts.get(key, 0):
                 problems.append(key)
+                if key in reasons:
+                    values.append((f"reason_{key}", reasons[key]))
         self._last_counts = counters
         if problems:
             level = DiagnosticStatus.WARN
