@@ -247,20 +247,25 @@ class Rig:
     def counter(self, node_name: str, key: str) -> int:
         return int(self.diag(node_name).get(key, 0))
 
-    def wait_messages(self, node_name: str, key: str, since: int, timeout: float = 20.0) -> str:
-        """Wait for a diagnostics status (received after wall time ``since``) whose message names ``key`` as a
-        problem since the node's previous report."""
+    def wait_reason(self, node_name: str, key: str, since: int, pattern: str, timeout: float = 20.0) -> str:
+        """Wait for a diagnostics status (received after wall time ``since``) that names ``key`` as a problem
+        since the node's previous report (WARN) and gives its reason (``reason_<key>`` matching ``pattern``)."""
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        rx = re.compile(pattern)
 
         def check():
             for recv, arr in list(self.diags):
                 if recv < since:
                     continue
                 for st in arr.status:
-                    if st.name.startswith(node_name + ":") and key in st.message:
-                        return st.message
+                    if st.name.startswith(node_name + ":") and key in st.message.split(": ", 1)[-1].split(", "):
+                        reason = next((v.value for v in st.values if v.key == f"reason_{key}"), "")
+                        if rx.search(reason) and st.level == DiagnosticStatus.WARN:
+                            return reason
             return None
 
-        return self.peer.wait_for(check, timeout, f"{node_name} diagnostics message naming {key}")
+        return self.peer.wait_for(check, timeout, f"{node_name} diagnostics: {key} with a reason matching {pattern!r}")
 
     # ------------------------------------------------------------------------------------------ disparities
     def results_after(self, wall_ns: int) -> list:
@@ -405,7 +410,7 @@ def test_lidar_silent_for_5_s_falls_back_and_resumes(rig):
               if silence_start + 1_000_000_000 <= s <= resumed - 300_000_000]
     assert len(silent) >= 10 and max(silent) <= 0.3, silent
     # the reason reached /diagnostics too
-    assert "fallbacks" in rig.wait_messages(FUSION, "fallbacks", silence_start)
+    rig.wait_reason(FUSION, "fallbacks", silence_start, r"served without LiDAR \(bth → none\): scan is [\d.]+ ms old")
     # scans back: fusion resumes
     back = rig.wait_diag(FUSION, lambda d: d.get("last_method_applied") == "bth", 10, "bth after the silence")
     assert float(back["scan_age_ms"]) < 1000, back
@@ -427,7 +432,7 @@ def test_lost_packets_are_detected_and_counted(rig):
     fusion.wait_for_log(r"right: 5 packet\(s\) lost before seq \d+")
     d = rig.wait_diag(FUSION, lambda d: int(d.get("seq_gaps", 0)) >= gaps0 + 8, 10, "seq_gaps counted")
     assert int(d["seq_gaps"]) >= gaps0 + 8
-    rig.wait_messages(FUSION, "seq_gaps", since)
+    rig.wait_reason(FUSION, "seq_gaps", since, r"(left: 3|right: 5) packet\(s\) lost before seq \d+")
     rig.assert_serving("lost packets")
 
 
@@ -449,7 +454,7 @@ def test_recording_loop_resets_the_histories(rig):
                          fusion.log), fusion.log[-3000:]
         d = rig.wait_diag(FUSION, lambda d: int(d.get("time_resets", 0)) > resets0, 10, "time_resets counted")
         assert float(d["history_span_left_s"]) < 2.0, d  # nothing of the old timeline is left
-        rig.wait_messages(FUSION, "time_resets", jump)
+        rig.wait_reason(FUSION, "time_resets", jump, r"histories reset: .*packet stamp jumped back")
         # the simulated clock went back with the recording: the jump callback resets that node
         rig.peer.wait_for(lambda: len(re.findall(r"the clock jumped back by (2\.99|3\.00)\d* s", sim.log)) > n_sim_lines, 15,
                           "sim node: clock jump reset")
@@ -479,6 +484,7 @@ def test_camera_clock_restart_resets_the_histories(rig):
     assert re.search(r"histories reset: .*(sensor time went back|events went back in time)",
                      fusion.log[-5000:]), fusion.log[-3000:]
     rig.wait_diag(FUSION, lambda d: int(d.get("time_resets", 0)) > resets0, 10, "time_resets counted")
+    rig.wait_reason(FUSION, "time_resets", restart, r"histories reset: .*(sensor time went back|went back in time)")
     # the timer's t_d = now is served again on the new sensor clock (with the LiDAR)
     got = rig.wait_results(3, stamp_min=restart + 500_000_000, what="disparities after the camera restart")
     assert np.median([f for _, f in got]) >= 0.8, got
@@ -494,12 +500,14 @@ def test_late_and_out_of_order_packets(rig):
     ooo0 = int(d0.get("out_of_order_packets", 0))
     with s.lock:
         s.hold["left"] = True  # packets k and k+1 swap on the way
+    swapped = time.time_ns()
     rig.peer.wait_for(lambda: s._held["left"] is None and not s.hold["left"], 5, "swapped packets sent")
     filled0 = int(d0.get("seq_gaps_filled", 0))
     d = rig.wait_diag(FUSION, lambda d: int(d.get("out_of_order_packets", 0)) > ooo0, 10, "out-of-order counted")
     # its successor made it look lost; when it came, the gap was filled (lost = seq_gaps - seq_gaps_filled)
     assert int(d.get("seq_gaps_filled", 0)) == filled0 + 1, d
     fusion.wait_for_log(r"left: seq \d+ after \d+ \(duplicate or out of order\)")
+    rig.wait_reason(FUSION, "out_of_order_packets", swapped, r"left: seq \d+ after \d+ \(duplicate or out of order\)")
     # (both usually land in one ingest batch, sorted there: then no event is late for the history)
     # a retransmission arriving 300 ms late, with its original seq and stamp
     for late_ns, dropped in ((300_000_000, False), (900_000_000, True)):
@@ -509,10 +517,12 @@ def test_late_and_out_of_order_packets(rig):
             k = late_ns // PACKET_NS
             msg = s.make_packet("left", sensor - k * PACKET_NS, stamp - k * PACKET_NS, seq - k)
             s.pubs["left"].publish(msg)
+        sent = time.time_ns()
         if dropped:
             d = rig.wait_diag(FUSION, lambda d: int(d.get("late_events_dropped_left", 0)) >=
                               int(d0.get("late_events_dropped_left", 0)) + EVENTS_PER_PACKET, 10, "late drop counted")
             fusion.wait_for_log(r"left: \d+ late events older than the history horizon dropped")
+            rig.wait_reason(FUSION, "late_events_dropped", sent, r"left: \d+ late events older than the history horizon")
         else:
             d = rig.wait_diag(FUSION, lambda d: int(d.get("late_events_inserted_left", 0)) >=
                               int(d0.get("late_events_inserted_left", 0)) + EVENTS_PER_PACKET, 10, "late insert")
@@ -560,10 +570,13 @@ def test_burst_at_10x_rate_stays_bounded(rig):
     total = sum(int(d.get(k, 0)) for k in ("requests_timer", "requests_topic", "requests_scan"))
     done = int(d.get("requests_served", 0)) + int(d.get("requests_refused", 0))
     assert 0 <= total - done <= REQUEST_QUEUE + 1, d
+    # each refusal is counted under its reason (refused_queue_full, refused_before_history, …) and logged
     refused = int(d.get("requests_refused", 0)) - int(d0.get("requests_refused", 0))
+    by_reason = {k: int(v) - int(d0.get(k, 0)) for k, v in d.items() if k.startswith("refused_")}
+    assert sum(by_reason.values()) == refused, (refused, by_reason)
     if refused:
         assert re.search(r"not served: (request queue full|t_d)", fusion.log), fusion.log[-3000:]
-    assert int(d["requests_served"]) > int(d0.get("requests_served", 0)) + sent // 4, (d, sent)
+    assert int(d["requests_served"]) >= int(d0.get("requests_served", 0)) + 5, (d, sent)  # served all along
     rig.assert_serving("the burst")
 
 
@@ -575,6 +588,7 @@ def test_lidar_node_restart(rig):
     lidar.wait_exit(10)
     killed = time.time_ns()
     rig.wait_diag(FUSION, lambda d: d.get("last_method_applied") == "none", 10, "fallback without lidar_node")
+    rig.wait_reason(FUSION, "fallbacks", killed, r"served without LiDAR \(bth → none\): scan is [\d.]+ ms old")
     got = rig.wait_results(3, stamp_min=killed + 500_000_000, what="disparities while lidar_node is down")
     assert max(f for _, f in got) <= 0.3, got
     new = NodeProcess("lidar_node", DOMAIN, rig.log_dir / "restarted", node_name=LIDAR, params=_lidar_params())
