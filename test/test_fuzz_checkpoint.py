@@ -15,6 +15,7 @@ import torch
 
 from levstereo_core.backbones import load_checkpoint
 from levstereo_core.backbones.checkpoint import CheckpointError
+from levstereo_core.bench.fuzz import address_space_limit
 
 
 def small_state():
@@ -62,6 +63,18 @@ def test_legacy_storage_size_claim_is_refused_before_allocating(tmp_path):
     # torch itself allocates the declared storage first and only then finds the data short
     with pytest.raises(CheckpointError, match="declares 4294967296 bytes of tensor data, but the file holds only"):
         load_checkpoint(path)
+
+
+def test_declared_string_length_is_not_allocated(tmp_path):
+    raw = saved({"model": small_state()}, legacy=True)
+    key = b"X\x0b\x00\x00\x00conv.weight"  # BINUNICODE 'conv.weight'
+    assert key in raw
+    path = tmp_path / "long_string.pth"
+    path.write_bytes(raw.replace(key, b"X\xf0\xff\xff\xffconv.weight", 1))  # declares a 4 GiB string
+    with address_space_limit(256 << 20):  # reading it from the file object allocated the 4 GiB first
+        with pytest.raises(CheckpointError, match="long_string.pth: not a readable torch checkpoint") as err:
+            load_checkpoint(path)
+    assert "MemoryError" not in str(err.value)
 
 
 def test_compressed_archive_entries_are_refused(tmp_path):

@@ -21,8 +21,10 @@ eventvppstereo layout plus a ``levstereo`` entry), readable by :func:`load_check
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
 import pickle
+import pickletools
 import zipfile
 from collections import OrderedDict
 from collections.abc import Mapping
@@ -198,21 +200,43 @@ def _check_zip_entries(path: Path) -> None:
                                       f"the {size}-byte file holds")
 
 
-# a pre-1.6 (legacy, non-zip) torch file starts with its magic number pickled at protocol 2
-LEGACY_MAGIC = pickle.dumps(torch.serialization.MAGIC_NUMBER, protocol=2)
+def _starts_with_legacy_magic(data: bytes) -> bool:
+    """Whether the first pickle in ``data`` is torch's legacy magic number (any protocol; nothing is executed)."""
+    values = []
+    try:
+        for opcode, arg, _pos in pickletools.genops(io.BytesIO(data)):
+            if opcode.name == "STOP":
+                break
+            if opcode.name not in ("PROTO", "FRAME", "MEMOIZE", "BINPUT", "LONG_BINPUT", "PUT"):
+                values.append(arg)
+    except Exception:  # noqa: BLE001 - not a well-formed first pickle
+        return False
+    return values == [torch.serialization.MAGIC_NUMBER]
 
 
-def _check_legacy_sizes(path: Path) -> None:
+def _legacy_source(path: Path) -> io.BytesIO:
+    """A non-zip file (torch < 1.6 format, or a bare pickle) as an in-memory stream.
+
+    Read from a file object, the unpickler would allocate every string/bytes length the file declares before
+    reading it (CPython's ``read(n)``); from memory, reads are bounded by the file. The stream costs the file's
+    size in memory, which loading its tensors needs anyway.
+    """
+    data = path.read_bytes()
+    if len(data) < 2 or data[0] != pickle.PROTO[0]:
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (neither a zip archive nor a pickle)")
+    if _starts_with_legacy_magic(data):
+        _check_legacy_sizes(path, data)
+    return io.BytesIO(data)
+
+
+def _check_legacy_sizes(path: Path, data: bytes) -> None:
     """Legacy (pre-1.6, non-zip) files: torch allocates every storage at the size the pickle declares before it
     reads the bytes. A dry run with meta storages (no allocation, no data read) gives the declared total, which a
-    genuine file holds in full. Files without the legacy magic are left to torch, which rejects them at once."""
-    with path.open("rb") as f:
-        if f.read(len(LEGACY_MAGIC)) != LEGACY_MAGIC:
-            return
+    genuine file holds in full."""
     from torch._subclasses.fake_tensor import FakeTensorMode
 
     with torch.serialization.safe_globals(_safe_globals()), FakeTensorMode():
-        obj = torch.load(path, weights_only=True)
+        obj = torch.load(io.BytesIO(data), weights_only=True)
     declared = {}
     stack = [obj]
     while stack:  # iterative: the unpickler builds arbitrarily deep containers
@@ -234,10 +258,11 @@ def _read(path: Path, map_location) -> Any:
     try:
         if zipfile.is_zipfile(path):
             _check_zip_entries(path)
+            source = path
         else:
-            _check_legacy_sizes(path)
+            source = _legacy_source(path)
         with torch.serialization.safe_globals(_safe_globals()):
-            return torch.load(path, map_location=map_location, weights_only=True)
+            return torch.load(source, map_location=map_location, weights_only=True)
     except CheckpointError:
         raise
     except pickle.UnpicklingError as exc:
