@@ -13,13 +13,17 @@ Measured from outside the node, as a user would:
   third: a lag that grows means the node falls behind);
 - packets: published per camera; received (the node's ``packets_*`` counters); lost in transport (``seq_gaps``
   − ``seq_gaps_filled``); dropped inside the node (``inbox_overflow``: the ingest thread was behind);
-- requests served and refused (refusals by reason, from the node's log);
+- requests: made by the node's timer (against ``rate_hz`` × duration), served, refused (by reason, from the
+  node's log);
 - memory: fusion_node's RSS (sampled every 0.2 s) at one third, at the end and its peak, against the bound
   the configuration sets on top of the RSS of a node that has served requests at this resolution (a 3 s warm
   phase at 0.5 Mev/s, histories nearly empty): both histories (``history.capacity × (1 + headroom)`` slots of
   13 bytes per camera) twice — a history compacting while a request holds its slice moves to a fresh buffer —,
-  the queues (``event_queue_depth`` + ``inbox_capacity`` packets per camera) and the Fast DDS shared-memory
-  segment.
+  the queues (``event_queue_depth`` + ``inbox_capacity`` packets per camera), the ingest thread's batches
+  (``ingest_batch`` packets per camera, raw and decoded) and two Fast DDS shared-memory segments (the
+  publisher's, read, and the node's own). Not in the bound: the allocator's slack (freed memory it keeps).
+- the diagnostics timer runs on the node's executor, which a packet flood delays: counts are read from a
+  report taken once the node has caught up (two successive reports with the same packet counts).
 """
 from __future__ import annotations
 
@@ -49,18 +53,30 @@ def _node_parameter_defaults() -> dict:
 
     h, n = HistoryConfig(), FusionNodeConfig()
     return {"history.capacity": h.capacity, "history.headroom": h.headroom, "inbox_capacity": n.inbox_capacity,
-            "event_queue_depth": n.event_queue_depth}
+            "event_queue_depth": n.event_queue_depth, "ingest_batch": n.ingest_batch}
 
 
-def memory_bound_bytes(params: dict, packet_bytes: int) -> dict:
-    """What the configuration lets fusion_node hold beyond its start-up memory (bytes, by part)."""
+def _timer_default() -> float:
+    from levstereo_ros.fusion_node import FusionNodeConfig
+
+    return FusionNodeConfig().rate_hz
+
+
+def memory_bound_bytes(params: dict, events_per_packet: int) -> dict:
+    """What the configuration lets fusion_node hold beyond the memory of a node serving requests (bytes, by
+    part). Not counted: the allocator's slack (freed memory it keeps for reuse)."""
     p = {**_node_parameter_defaults(), **params}
+    packet_bytes = events_per_packet * MONO_BYTES
     history = 2 * int(p["history.capacity"] * (1 + p["history.headroom"])) * EVENT_BYTES
-    queues = 2 * (int(p["inbox_capacity"]) + int(p["event_queue_depth"])) * packet_bytes
     # a history compacting while a request still holds its slice moves to a fresh buffer and leaves the old
     # one to the slice (levstereo_core.history): two buffers per camera at the most, the second one transient
-    return {"histories": history, "history_fresh_buffers": history, "queues": queues,
-            "transport": SHM_SEGMENT_BYTES}
+    queues = 2 * (int(p["inbox_capacity"]) + int(p["event_queue_depth"])) * packet_bytes
+    # the ingest thread takes up to ingest_batch packets per camera off the inbox and decodes them (decoded
+    # events, then the run's concatenation) before they enter the history
+    batches = 2 * int(p["ingest_batch"]) * (packet_bytes + 2 * events_per_packet * EVENT_BYTES)
+    # shared memory mapped by the node: the publisher's segment it reads, its own it writes results into
+    return {"histories": history, "history_fresh_buffers": history, "queues": queues, "ingest_batches": batches,
+            "transport": 2 * SHM_SEGMENT_BYTES}
 
 
 def _refusals(log: str) -> dict:
@@ -96,16 +112,30 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
     rng = np.random.default_rng(2)
     peer = Peer(domain, "bench_load")
     lags: list[tuple[float, float]] = []  # (monotonic receipt time, lag ms)
-    diag: dict = {}
 
     def on_disparity(msg):
         lags.append((time.monotonic(), (time.time_ns() - stamp_to_ns(msg.header.stamp)) / 1e6))
 
+    reports: list[dict] = []  # every diagnostics report of the node, in arrival order
+
     def on_diag(msg):
         for st in msg.status:
             if st.name.startswith("fusion_load:"):
-                diag.clear()
-                diag.update({v.key: v.value for v in st.values})
+                reports.append({v.key: v.value for v in st.values})
+
+    def settled_report(timeout_s: float = 20.0) -> dict:
+        """A report after the node has caught up: its diagnostics timer runs on the executor, which a packet
+        flood delays, and the inbox may still be draining — wait for two successive reports with the same
+        packet counts."""
+        n0 = len(reports)
+        deadline = time.monotonic() + timeout_s
+        key = lambda r: (r.get("packets_left"), r.get("packets_right"))  # noqa: E731
+        while time.monotonic() < deadline:
+            new = reports[n0:]
+            if len(new) >= 2 and key(new[-1]) == key(new[-2]):
+                return dict(new[-1])
+            time.sleep(0.1)
+        return dict(reports[-1]) if reports else {}
 
     rel = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE)
     peer.node.create_subscription(DisparityImage, "/disparity", on_disparity, rel)
@@ -130,7 +160,6 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
 
     load_templates = make_templates(per_packet)
     warm_templates = make_templates(max(1, int(round(WARM_RATE * packet_ms / 1000))))
-    packet_bytes = per_packet * MONO_BYTES
     node = NodeProcess("fusion_node", domain, log_dir, node_name="fusion_load", params=params)
     proc = psutil.Process(node.proc.pid)
     rss: list[tuple[float, int]] = []
@@ -178,8 +207,7 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
         peer.wait_for(lambda: len(lags) >= 2, 60, "disparities in the warm phase")
         rss_serving = proc.memory_info().rss
         served_warm = len(lags)
-        time.sleep(1.0)  # a diagnostics report after the warm phase: the load's counts start from it
-        at_start = dict(diag)
+        at_start = settled_report()  # the load's counts start from it
         log_at_start = len(node.log)
         behind[0] = 0
         start = time.monotonic()
@@ -188,8 +216,7 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
         stream(load_templates, duration_s, start, True)
         published = seq[0] - seq0
         cpu = (sum(proc.cpu_times()[:2]) - cpu0) / (time.monotonic() - start)
-        time.sleep(1.5)  # the last diagnostics report
-        final = dict(diag)
+        final = settled_report()
         node.assert_clean_exit()
     finally:
         if node.running():
@@ -203,7 +230,7 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
     first = [lag for t, lag in t_lags if t < third]
     last = [lag for t, lag in t_lags if t >= 2 * third]
     rss_values = [v for _, v in rss] or [0]
-    bound = memory_bound_bytes(params, packet_bytes)
+    bound = memory_bound_bytes(params, per_packet)
     def count(key: str) -> int:  # during the load phase
         return int(final.get(key, 0)) - int(at_start.get(key, 0))
 
@@ -216,7 +243,9 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
         # a packet dropped from the inbox is also a gap in the seq numbers the ingest thread sees
         "packets_lost_in_transport": count("seq_gaps") - count("seq_gaps_filled") - count("inbox_overflow"),
         "packets_dropped_in_node": count("inbox_overflow"),
-        "disparities": len(lags), "requests_served": count("requests_served"),
+        "disparities": len(lags), "requests_timer": count("requests_timer"),
+        "timer_rate_hz": float(params.get("rate_hz", _timer_default())),
+        "requests_served": count("requests_served"),
         "requests_refused": count("requests_refused"), "refusals": _refusals(node.log[log_at_start:]),
         "lag_p50_ms": float(np.percentile(lag_all, 50)) if lag_all else float("nan"),
         "lag_p99_ms": float(np.percentile(lag_all, 99)) if lag_all else float("nan"),
@@ -225,6 +254,7 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
         "rss_idle_mb": rss_idle / mb, "rss_serving_mb": rss_serving / mb, "peak_rss_mb": max(rss_values) / mb,
         "rss_one_third_mb": next((v for t, v in rss if t >= third), rss_values[-1]) / mb,
         "rss_end_mb": rss_values[-1] / mb,
+        "rss_series_mb": [round(v / mb) for t, v in rss[::5]],  # every second
         "rss_bound_mb": (rss_serving + sum(bound.values())) / mb, "rss_bound_parts_mb": {k: v / mb for k, v in bound.items()},
         "history_events": {s: int(final.get(f"history_events_{s}", 0)) for s in ("left", "right")},
         "node_cpu_cores": cpu, "load_average": os.getloadavg()[0],

@@ -52,6 +52,8 @@ def run(quick: bool) -> list[BenchResult]:
         BenchResult("load: request lag, first third (median)", r["lag_first_third_ms"], "ms", note=rate),
         BenchResult("load: request lag, last third (median)", r["lag_last_third_ms"], "ms",
                     note="compare with the first third: a growing lag means falling behind"),
+        BenchResult("load: timer requests made", float(r["requests_timer"]), "requests",
+                    note=f"of {r['timer_rate_hz'] * r['duration_s']:.0f} due at {r['timer_rate_hz']:g} Hz"),
         BenchResult("load: requests served", float(r["requests_served"]), "requests",
                     note=f"refused {r['requests_refused']}: {r['refusals']}"[:300]),
         BenchResult("load: packets ingested", 100.0 * ingested / max(1, published), "%",
@@ -59,8 +61,7 @@ def run(quick: bool) -> list[BenchResult]:
         BenchResult("load: packets lost in transport", float(r["packets_lost_in_transport"]), "packets",
                     note="seq gaps not explained by drops inside the node (best-effort DDS)"),
         BenchResult("load: packets dropped in the node", float(r["packets_dropped_in_node"]), "packets",
-                    note=f"inbox overflow: the ingest thread was behind (inbox {r['rss_bound_parts_mb']['queues']:.0f} "
-                         "MiB of queues)"),
+                    note="inbox overflow (oldest dropped): the ingest thread was behind"),
         BenchResult("load: fusion_node peak RSS", r["peak_rss_mb"], "MiB", target=round(r["rss_bound_mb"], 1),
                     note=f"bound = serving RSS {r['rss_serving_mb']:.0f} MiB + "
                          + " + ".join(f"{k} {v:.0f}" for k, v in r["rss_bound_parts_mb"].items())),
