@@ -14,6 +14,7 @@ import pytest
 
 from levstereo_core.bagio import BagReadError, RecordingWriter, open_recording
 from levstereo_core.bagio import messages as m
+from levstereo_core.bench.fuzz import address_space_limit
 from levstereo_core.calibration import StereoCalibration
 from levstereo_core.events import Events
 from levstereo_core.msgdefs import typestore
@@ -180,3 +181,64 @@ def test_bag_without_event_topics_reads(tmp_path):
         assert rec.time_offsets() == {}
         items = list(rec.items())
     assert len(items) == 1 and items[0].xyz.tolist() == [[1.0, 2.0, 3.0]] and items[0].t_ns == 7
+
+
+def ros1_bag(path):
+    from levstereo_core.datasets.fixtures import write_velodyne_bag
+
+    rng = np.random.default_rng(1)
+    scans = [(10**18 + k * 10**8, rng.normal(0, 5, (30, 3)), rng.uniform(0, 1, 30), rng.integers(0, 16, 30),
+              np.linspace(0, 0.1, 30)) for k in range(3)]
+    return write_velodyne_bag(path, scans)
+
+
+def ros1_records(data: bytes):
+    """(position, op, header_len, data_len) of the top-level records of a ROS 1 bag."""
+    out, pos = [], 13
+    while pos < len(data):
+        (header_len,) = struct.unpack_from("<I", data, pos)
+        header = data[pos + 4:pos + 4 + header_len]
+        (data_len,) = struct.unpack_from("<I", data, pos + 4 + header_len)
+        op = header[header.index(b"op=") + 3]
+        out.append((pos, op, header_len, data_len))
+        pos += 8 + header_len + data_len
+    return out
+
+
+@pytest.mark.parametrize("what", ["bag header length", "chunk data length", "index position"])
+def test_ros1_bag_lengths_and_offsets_are_checked_before_reading(tmp_path, what):
+    path = ros1_bag(tmp_path / "lidar.bag")
+    data = bytearray(path.read_bytes())
+    records = ros1_records(bytes(data))
+    if what == "bag header length":
+        struct.pack_into("<I", data, 13, 0xFFFFFFF0)
+        expected = "declares a 4294967280-byte header"
+    elif what == "chunk data length":
+        pos, _, header_len, _ = next(r for r in records if r[1] == 0x05)
+        struct.pack_into("<I", data, pos + 4 + header_len, 0xFFFFFFF0)
+        expected = "declares 4294967280 data bytes"
+    else:
+        at = data.index(b"index_pos=") + len(b"index_pos=")
+        struct.pack_into("<Q", data, at, struct.unpack_from("<Q", data, at)[0] + 3)
+        expected = "index position .* is not the start of a record"
+    path.write_bytes(bytes(data))
+    with address_space_limit(256 << 20):  # rosbags read(4 GiB) the declared lengths
+        with pytest.raises(BagReadError, match=f"lidar.bag: corrupt or truncated bag file: .*{expected}"):
+            read_everything(path)
+
+
+def test_point_attributes_with_several_values_per_point_are_named():
+    cloud = m.point_cloud(stamp=1, xyz=np.zeros((2, 3), np.float32))
+    cloud.fields[3].count = 2  # intensity: 2 float32 per point overlapping ring and time
+    with pytest.raises(m.BagMessageError, match="field 'intensity' has count 2"):  # LidarScan raised ValueError
+        m.parse_point_cloud(cloud)
+
+
+def test_header_length_is_checked_even_without_a_footer(tmp_path, plain_mcap):
+    data = bytearray(plain_mcap.read_bytes()[:200])  # truncated: no footer, and rosbags reads the header first
+    struct.pack_into("<Q", data, 9, 2**40)
+    bag = damaged_copy(tmp_path, plain_mcap, bytes(data))
+    with address_space_limit(256 << 20):
+        with pytest.raises(BagReadError, match="header record .* declares 1099511627776 bytes") as err:
+            read_everything(bag)
+    assert "MemoryError" not in str(err.value)

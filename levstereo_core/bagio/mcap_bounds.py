@@ -92,17 +92,21 @@ def check_mcap_bounds(path) -> None:
     path = Path(path)
     size = path.stat().st_size
     with path.open("rb") as f:
-        if size < len(MAGIC) + RECORD_HEAD + FOOTER_BYTES or f.read(len(MAGIC)) != MAGIC:
-            return  # not an MCAP file, or one too short to hold a footer: rosbags rejects it without big reads
+        if f.read(len(MAGIC)) != MAGIC:
+            return  # not an MCAP file: rosbags rejects it before reading any length
+        head = f.read(RECORD_HEAD)
+        if len(head) < RECORD_HEAD or head[0] != OP_HEADER:
+            return  # rosbags stops at "Unexpected record" or a truncated length
+        # rosbags reads the header record before it looks for the footer
+        _, length = _head(f, len(MAGIC), size, "header")
+        data_start = len(MAGIC) + RECORD_HEAD + length
+        if size < data_start + FOOTER_BYTES:
+            return  # no room for a footer: rosbags rejects the file without further reads
         footer_at = size - FOOTER_BYTES
         f.seek(footer_at)
         footer = f.read(FOOTER_BYTES)
         if footer[-len(MAGIC):] != MAGIC or footer[0] != OP_FOOTER:
-            return  # rosbags rejects a missing footer before reading any length
-        op, length = _head(f, len(MAGIC), footer_at, "header")
-        if op != OP_HEADER:
-            return  # rosbags stops at "Unexpected record"
-        data_start = len(MAGIC) + RECORD_HEAD + length
+            return  # rosbags rejects a missing footer before reading any other length
         (summary_start,) = struct.unpack_from("<Q", footer, RECORD_HEAD)
         if summary_start and not data_start <= summary_start <= footer_at:
             return  # rosbags: "Invalid MCAP summary offset"

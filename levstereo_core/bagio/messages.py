@@ -136,6 +136,10 @@ def parse_point_cloud(msg) -> dict[str, np.ndarray]:
     missing = [n for n in ("x", "y", "z") if n not in cols]
     if missing:
         raise BagMessageError(f"PointCloud2 has no {', '.join(missing)} field(s) (fields: {', '.join(cols)})")
+    for name in ("x", "y", "z", "intensity", "ring", "time", "t"):
+        if name in cols and cols[name].ndim != 1:
+            raise BagMessageError(f"PointCloud2 field {name!r} has count {cols[name].shape[1]}; expected one value "
+                                  "per point")
     n = cols["x"].shape[0]
     xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float32)
 

@@ -39,6 +39,7 @@ from levstereo_core.events import Events, concatenate
 from levstereo_core.msgdefs import EVENT_PACKET, LEGACY_EVENT_ARRAY, typestore
 from levstereo_core.bagio import messages as m
 from levstereo_core.bagio.mcap_bounds import McapBoundsError, check_mcap_bounds
+from levstereo_core.bagio.rosbag1_bounds import RosbagBoundsError, check_rosbag1_bounds
 
 __all__ = ["open_recording", "Recording", "CameraEvents", "CalibrationUpdate", "Transforms", "BagReadError",
            "RecordingItem", "OFFSET_PACKETS"]
@@ -137,11 +138,15 @@ class Recording:
             raise BagReadError(f"{self.path}: no such bag")
         self.time = time
         self._reader = None
-        for storage_file in ([self.path] if self.path.suffix == ".mcap" else sorted(self.path.glob("*.mcap"))):
+        files = [self.path] if self.path.is_file() else sorted(self.path.glob("*.mcap"))
+        for storage_file in files:
             try:  # before rosbags allocates whatever a corrupt length field declares
-                check_mcap_bounds(storage_file)
-            except (McapBoundsError, OSError) as exc:
-                raise BagReadError(f"{storage_file}: corrupt or truncated MCAP file: {exc}") from exc
+                if storage_file.suffix == ".bag":
+                    check_rosbag1_bounds(storage_file)
+                elif storage_file.suffix == ".mcap":
+                    check_mcap_bounds(storage_file)
+            except (McapBoundsError, RosbagBoundsError, OSError) as exc:
+                raise BagReadError(f"{storage_file}: corrupt or truncated bag file: {exc}") from exc
         try:
             self._reader = AnyReader([self.path], default_typestore=typestore())
             self._reader.open()
