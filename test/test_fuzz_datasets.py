@@ -21,6 +21,7 @@ from levstereo_core.datasets import DatasetFormatError
 from levstereo_core.datasets.dsec import DsecSequence
 from levstereo_core.datasets.fixtures import make_dsec_sequence, make_m3ed_sequence
 from levstereo_core.datasets.m3ed import M3edSequence
+from levstereo_core.bench.fuzz import address_space_limit
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*ouster-sdk not available:RuntimeWarning")
 SIZE = dict(width=32, height=24, num_events=300, num_frames=2)
@@ -187,3 +188,40 @@ def test_m3ed_lidar_poses_must_be_rigid(m3ed_copy):
     replace_dataset(gt_path, "Ln_T_L0", poses)
     with pytest.raises(DatasetFormatError, match=r"_depth_gt\.h5 \[Ln_T_L0\]: pose 1 is not a rigid transform"):
         read_m3ed(data_path)
+
+
+def test_velodyne_bag_damage_is_named(tmp_path):
+    fx = make_dsec_sequence(tmp_path / "d", with_lidar_bag=True, **SIZE)
+    data = bytearray(fx.lidar_bag.read_bytes())
+    struct.pack_into("<I", data, 13, 0xFFFFFFF0)  # the bag header record's length: rosbags read(4 GiB)
+    fx.lidar_bag.write_bytes(bytes(data))
+    with DsecSequence(fx.path) as s, address_space_limit(256 << 20):
+        with pytest.raises(DatasetFormatError, match=r"lidar_imu\.bag: not a readable ROS 1 bag .*4294967280-byte"):
+            list(s.lidar_scans())
+
+
+def test_velodyne_fields_with_several_values_per_point_are_named(tmp_path):
+    from rosbags.rosbag1 import Reader, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    fx = make_dsec_sequence(tmp_path / "d", with_lidar_bag=True, **SIZE)
+    store = get_typestore(Stores.ROS1_NOETIC)
+    with Reader(fx.lidar_bag) as reader:
+        conn = next(c for c in reader.connections if c.topic == "/velodyne_points")
+        _, stamp, raw = next(reader.messages(connections=[conn]))
+    msg = store.deserialize_ros1(raw, conn.msgtype)
+    msg.fields[3].count = 2  # intensity, 8 bytes per point: overlaps ring and time
+    fx.lidar_bag.unlink()
+    with Writer(fx.lidar_bag) as w:
+        c = w.add_connection("/velodyne_points", conn.msgtype, typestore=store)
+        w.write(c, stamp, store.serialize_ros1(msg, conn.msgtype))
+    with DsecSequence(fx.path) as s:
+        with pytest.raises(DatasetFormatError, match=r"\[/velodyne_points\]: field 'intensity' has count > 1"):
+            list(s.lidar_scans())  # was a bare ValueError from LidarScan
+
+
+def test_m3ed_non_utf8_string_is_named(m3ed_copy):
+    data_path, _ = m3ed_copy
+    replace_dataset(data_path, "prophesee/left/calib/distortion_model", np.bytes_(b"\xffradtan"))
+    with pytest.raises(DatasetFormatError, match=r"\[prophesee/left/calib/distortion_model\]: not a UTF-8 string"):
+        read_m3ed(data_path)  # was UnicodeDecodeError

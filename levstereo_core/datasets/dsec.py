@@ -320,16 +320,19 @@ def read_velodyne_bag(bag_path: Path, topic: str = VELODYNE_TOPIC) -> Iterator[L
     The layout (``/velodyne_points``, XYZIRT, UNIX-epoch header stamps) is documented only by third-party readers;
     their alignment rule — stamp modulo one day = µs since UTC midnight, the event clock — is applied here.
     """
-    from rosbags.rosbag1 import Reader, ReaderError
+    from rosbags.rosbag1 import Reader
     from rosbags.typesys import Stores, get_typestore
+
+    from ..bagio.rosbag1_bounds import check_rosbag1_bounds
 
     store = get_typestore(Stores.ROS1_NOETIC)
     require_file(bag_path, "raw LiDAR ROS 1 bag")
     try:
+        check_rosbag1_bounds(bag_path)  # before rosbags allocates what a corrupt length declares
         reader = Reader(bag_path)
         reader.open()
-    except ReaderError as exc:
-        raise DatasetFormatError(bag_path, None, f"not a readable ROS 1 bag ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - ReaderError, but also struct/assertion errors on damaged indexes
+        raise DatasetFormatError(bag_path, None, f"not a readable ROS 1 bag ({type(exc).__name__}: {exc})") from None
     try:
         conns = [c for c in reader.connections if c.topic == topic]
         if not conns:
@@ -337,31 +340,38 @@ def read_velodyne_bag(bag_path: Path, topic: str = VELODYNE_TOPIC) -> Iterator[L
         for c in conns:
             if c.msgtype != "sensor_msgs/msg/PointCloud2":
                 raise DatasetFormatError(bag_path, topic, f"expected sensor_msgs/PointCloud2, got {c.msgtype}")
-        try:
-            for conn, _ts, raw in reader.messages(connections=conns):
+        messages = reader.messages(connections=conns)
+        while True:
+            try:
+                conn, _ts, raw = next(messages)
                 msg = store.deserialize_ros1(raw, conn.msgtype)
-                try:
-                    f = read_fields(msg.fields, msg.data, point_step=msg.point_step, row_step=msg.row_step,
-                                    height=msg.height, width=msg.width, is_bigendian=bool(msg.is_bigendian))
-                    for name in ("x", "y", "z"):
-                        if name not in f:
-                            raise PointCloudError(f"PointCloud2 has no {name!r} field (fields: {sorted(f)})")
-                except PointCloudError as exc:
-                    raise DatasetFormatError(bag_path, topic, str(exc)) from None
-                stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-                n = f["x"].size
-                xyz = np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float32)
-                ok = np.all(np.isfinite(xyz), axis=1)
-                yield LidarScan(
-                    t_ns=stamp_ns % (SECONDS_PER_DAY * 1_000_000_000),
-                    xyz=xyz[ok],
-                    intensity=f.get("intensity", np.zeros(n, np.float32)).astype(np.float32)[ok],
-                    ring=f.get("ring", np.zeros(n, np.uint16)).astype(np.uint16)[ok],
-                    time=f.get("time", np.zeros(n, np.float32)).astype(np.float32)[ok],
-                    source="velodyne bag",
-                )
-        except ReaderError as exc:
-            raise DatasetFormatError(bag_path, topic, f"cannot be read ({exc})") from None
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - a damaged chunk or message: name the bag, not the library
+                raise DatasetFormatError(bag_path, topic, f"cannot be read ({type(exc).__name__}: {exc})") from None
+            try:
+                f = read_fields(msg.fields, msg.data, point_step=msg.point_step, row_step=msg.row_step,
+                                height=msg.height, width=msg.width, is_bigendian=bool(msg.is_bigendian))
+                for name in ("x", "y", "z"):
+                    if name not in f:
+                        raise PointCloudError(f"PointCloud2 has no {name!r} field (fields: {sorted(f)})")
+                for name in ("x", "y", "z", "intensity", "ring", "time"):
+                    if name in f and f[name].ndim != 1:
+                        raise PointCloudError(f"field {name!r} has count > 1; expected one value per point")
+            except PointCloudError as exc:
+                raise DatasetFormatError(bag_path, topic, str(exc)) from None
+            stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            n = f["x"].size
+            xyz = np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float32)
+            ok = np.all(np.isfinite(xyz), axis=1)
+            yield LidarScan(
+                t_ns=stamp_ns % (SECONDS_PER_DAY * 1_000_000_000),
+                xyz=xyz[ok],
+                intensity=f.get("intensity", np.zeros(n, np.float32)).astype(np.float32)[ok],
+                ring=f.get("ring", np.zeros(n, np.uint16)).astype(np.uint16)[ok],
+                time=f.get("time", np.zeros(n, np.float32)).astype(np.float32)[ok],
+                source="velodyne bag",
+            )
     finally:
         reader.close()
 

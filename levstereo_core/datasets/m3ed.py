@@ -91,7 +91,10 @@ def _scalar_str(h5, key: str) -> str:
     ds = h5_dataset(h5, key, kinds="SOUa")
     value = read_slice(ds, ())
     value = value.item() if isinstance(value, np.ndarray) else value
-    return value.decode() if isinstance(value, bytes) else str(value)
+    try:
+        return value.decode() if isinstance(value, bytes) else str(value)
+    except UnicodeDecodeError as exc:
+        raise DatasetFormatError(Path(h5.filename), key, f"not a UTF-8 string ({exc})") from None
 
 
 def read_camera_calib(h5, group: str) -> M3edCamera:
