@@ -11,9 +11,11 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from hypothesis import given
 
 from levstereo_core.bagio import BagReadError, RecordingWriter, open_recording
 from levstereo_core.bagio import messages as m
+from levstereo_core.bench import fuzz
 from levstereo_core.bench.fuzz import address_space_limit
 from levstereo_core.calibration import StereoCalibration
 from levstereo_core.events import Events
@@ -242,3 +244,19 @@ def test_header_length_is_checked_even_without_a_footer(tmp_path, plain_mcap):
         with pytest.raises(BagReadError, match="header record .* declares 1099511627776 bytes") as err:
             read_everything(bag)
     assert "MemoryError" not in str(err.value)
+
+
+# ---------------------------------------------------------------------------------------------- fuzzing
+@pytest.fixture(scope="module")
+def bag_reader_target(tmp_path_factory):
+    target = fuzz.fresh("bag_reader").setup(tmp_path_factory.mktemp("fuzz_bag_reader"))
+    yield target
+    target.teardown()
+
+
+@fuzz.ci_settings(max_examples=300, deadline_s=30)
+@given(case=fuzz.BAG_READER.cases())
+def test_reader_survives_damaged_bags(bag_reader_target, case):
+    """mcap (zstd, uncompressed, mono events) and sqlite3 bags with byte flips, truncation, overwritten length fields, insertions; also their metadata.yaml and the bare .mcap path."""
+    outcome = fuzz.check_case(bag_reader_target, case)
+    assert outcome.failure is None, outcome.failure

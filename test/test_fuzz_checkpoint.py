@@ -12,10 +12,14 @@ import zipfile
 
 import pytest
 import torch
+from hypothesis import given
 
 from levstereo_core.backbones import load_checkpoint
 from levstereo_core.backbones.checkpoint import CheckpointError
+from levstereo_core.bench import fuzz
 from levstereo_core.bench.fuzz import address_space_limit
+
+pytestmark = pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")
 
 
 def small_state():
@@ -46,7 +50,7 @@ def rezip(raw: bytes, edit=lambda name, data: data, deflate=()) -> bytes:
     b"\x80\x02J\x01",  # truncated BININT: struct.error
     b"\x80\x02(t\x85.",  # TUPLE1 after an empty MARK tuple... then STOP
     saved({"model": small_state()}, legacy=True)[:-40],  # storage bytes cut off
-])
+], ids=["append-on-empty-stack", "truncated-binint", "tuple-after-mark", "legacy-truncated"])
 def test_corrupt_pickles_are_checkpoint_errors(tmp_path, raw):
     path = tmp_path / "bad.pth"
     path.write_bytes(raw)
@@ -113,3 +117,19 @@ def test_deeply_nested_config_is_refused(tmp_path):
     path.write_bytes(rezip(saved({"model": small_state(), "cfg": [7]}), nest))
     with pytest.raises(CheckpointError, match="deep.pth: the stored configuration nests deeper than 100 levels"):
         load_checkpoint(path)  # was RecursionError while converting the config to plain dicts
+
+
+# ---------------------------------------------------------------------------------------------- fuzzing
+@pytest.fixture(scope="module")
+def checkpoint_target(tmp_path_factory):
+    target = fuzz.fresh("checkpoint").setup(tmp_path_factory.mktemp("fuzz_checkpoint"))
+    yield target
+    target.teardown()
+
+
+@fuzz.ci_settings(max_examples=400, deadline_s=30)
+@given(case=fuzz.CHECKPOINT.cases())
+def test_loader_survives_damaged_files(checkpoint_target, case):
+    """torch zip and legacy checkpoints with byte edits, zip archives with only their pickle edited, random bytes."""
+    outcome = fuzz.check_case(checkpoint_target, case)
+    assert outcome.failure is None, outcome.failure

@@ -7,12 +7,14 @@ and polarities; the counters add up (every complete word is an event or a counte
 from __future__ import annotations
 
 import array
+import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given
 
-from levstereo_core.codecs import CodecError, MalformedPayloadError, make_decoder, make_encoder
+from levstereo_core.bench import fuzz
+from levstereo_core.codecs import CodecError, make_decoder, make_encoder
 from levstereo_core.events import Events
 
 # ---------------------------------------------------------------------------------------------- regressions
@@ -44,3 +46,32 @@ def test_evt3_decode_until_accepts_any_integer_limit():
     mono = make_decoder("mono", 64, 48)
     assert len(mono.decode_until(make_encoder("mono", 64, 48).encode(Events(x=[1], y=[1], t=[7], p=[1])), 7,
                                  -2**70).events) == 0
+
+
+# ---------------------------------------------------------------------------------------------- fuzzing
+@pytest.fixture(scope="module")
+def codecs_target(tmp_path_factory):
+    target = fuzz.fresh("codecs").setup(tmp_path_factory.mktemp("fuzz_codecs"))
+    yield target
+    target.teardown()
+
+
+@fuzz.ci_settings(max_examples=400, deadline_s=5)
+@given(case=fuzz.CODECS.cases())
+def test_decoders_survive_any_payload(codecs_target, case):
+    """mono/evt3 × strict/non-strict × decode/decode_with_triggers/decode_packets/decode_until/reset sequences."""
+    outcome = fuzz.check_case(codecs_target, case)
+    assert outcome.failure is None, outcome.failure
+
+
+def test_the_checker_catches_what_it_should(codecs_target):
+    """The property checks are live: a decoder that crashes, hangs or returns bad events is reported."""
+    bad = fuzz.FuzzTarget("broken", 0.5, fuzz.CODECS.strategy, lambda t, case: [][1], fuzz.CODECS.documented_for)
+    assert "undocumented builtins.IndexError" in fuzz.check_case(bad, ("mono", 1, 1, False, [])).failure
+    slow = fuzz.FuzzTarget("slow", 0.2, fuzz.CODECS.strategy, lambda t, case: time.sleep(2), fuzz.CODECS.documented_for)
+    assert fuzz.check_case(slow, ("mono", 1, 1, False, [])).failure.startswith("hang")
+    greedy = fuzz.FuzzTarget("greedy", 5, fuzz.CODECS.strategy, lambda t, case: np.ones(2**31, np.uint8),
+                             fuzz.CODECS.documented_for)
+    assert fuzz.check_case(greedy, ("mono", 1, 1, False, [])).failure.startswith("allocation beyond")
+    assert fuzz.check_case(codecs_target, ("mono", 4, 4, True, [("decode", (bytes(9), "bytes"), 0)])).failure is None
+    assert codecs_target.state["inner_rejections"] >= 1  # strict: the partial word was refused, with a message

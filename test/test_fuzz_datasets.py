@@ -16,12 +16,14 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given
 
+from levstereo_core.bench import fuzz
+from levstereo_core.bench.fuzz import address_space_limit
 from levstereo_core.datasets import DatasetFormatError
 from levstereo_core.datasets.dsec import DsecSequence
 from levstereo_core.datasets.fixtures import make_dsec_sequence, make_m3ed_sequence
 from levstereo_core.datasets.m3ed import M3edSequence
-from levstereo_core.bench.fuzz import address_space_limit
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*ouster-sdk not available:RuntimeWarning")
 SIZE = dict(width=32, height=24, num_events=300, num_frames=2)
@@ -225,3 +227,19 @@ def test_m3ed_non_utf8_string_is_named(m3ed_copy):
     replace_dataset(data_path, "prophesee/left/calib/distortion_model", np.bytes_(b"\xffradtan"))
     with pytest.raises(DatasetFormatError, match=r"\[prophesee/left/calib/distortion_model\]: not a UTF-8 string"):
         read_m3ed(data_path)  # was UnicodeDecodeError
+
+
+# ---------------------------------------------------------------------------------------------- fuzzing
+@pytest.fixture(scope="module")
+def datasets_target(tmp_path_factory):
+    target = fuzz.fresh("datasets").setup(tmp_path_factory.mktemp("fuzz_datasets"))
+    yield target
+    target.teardown()
+
+
+@fuzz.ci_settings(max_examples=300, deadline_s=30)
+@given(case=fuzz.DATASETS.cases())
+def test_readers_survive_damaged_sequences(datasets_target, case):
+    """DSEC (events, rectify maps, PNGs, YAML, timestamps, LiDAR bag) and M3ED (data and GT files): byte edits, HDF5 dataset edits (deleted, resized, retyped, bad values) and YAML/text token edits."""
+    outcome = fuzz.check_case(datasets_target, case)
+    assert outcome.failure is None, outcome.failure

@@ -10,7 +10,9 @@ import types
 
 import numpy as np
 import pytest
+from hypothesis import given
 
+from levstereo_core.bench import fuzz
 from levstereo_core.pointcloud import PointCloudError, PointField, from_message, read_fields, read_xyz
 
 XYZ = [PointField("x", 0, 7), PointField("y", 4, 7), PointField("z", 8, 7)]
@@ -49,3 +51,19 @@ def test_non_contiguous_array_data_is_parsed():
     assert np.array_equal(from_message(msg), xyz.reshape(2, 3))
     with pytest.raises(PointCloudError, match="bytes-like"):
         read_fields(XYZ, "not bytes", point_step=12)
+
+
+# ---------------------------------------------------------------------------------------------- fuzzing
+@pytest.fixture(scope="module")
+def pointcloud_target(tmp_path_factory):
+    target = fuzz.fresh("pointcloud").setup(tmp_path_factory.mktemp("fuzz_pointcloud"))
+    yield target
+    target.teardown()
+
+
+@fuzz.ci_settings(max_examples=400, deadline_s=5)
+@given(case=fuzz.POINTCLOUD.cases())
+def test_parser_survives_any_layout(pointcloud_target, case):
+    """any field layout, sizes and bytes (and near-valid driver layouts), through read_fields, read_xyz, from_message and the bag layer's parse_point_cloud."""
+    outcome = fuzz.check_case(pointcloud_target, case)
+    assert outcome.failure is None, outcome.failure

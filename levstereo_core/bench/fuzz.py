@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import array
 import contextlib
+import dataclasses
 import json
 import os
 import resource
@@ -384,6 +385,7 @@ def _run_codec(target, case):
         except MalformedPayloadError as exc:
             if not strict:
                 raise
+            target.state["inner_rejections"] = target.state.get("inner_rejections", 0) + 1
             if not str(exc) or not 0 <= exc.byte_offset <= max(sizes):
                 raise PropertyViolation(f"MalformedPayloadError at offset {exc.byte_offset}: {exc!r}") from None
             _check_events(exc.events, width, height, "MalformedPayloadError.events")
@@ -857,6 +859,11 @@ CHECKPOINT = FuzzTarget("checkpoint", 20.0, _checkpoint_cases, _run_checkpoint, 
 TARGETS: dict[str, FuzzTarget] = {t.name: t for t in (CODECS, POINTCLOUD, BAG_READER, DATASETS, CHECKPOINT)}
 
 
+def fresh(name: str) -> FuzzTarget:
+    """A new, not yet set up instance of the target ``name`` (its own work folder and state)."""
+    return dataclasses.replace(TARGETS[name], workdir=None, state={})
+
+
 # ============================================================================================== driver
 @dataclass
 class FuzzReport:
@@ -877,6 +884,7 @@ def fuzz(target: FuzzTarget, cases: int, seed: int, *, max_failures_kept: int = 
     """Run ``cases`` hypothesis-generated cases of ``target`` (random, not derandomised), recording failures."""
     from hypothesis import seed as hypothesis_seed
 
+    target = fresh(target.name) if target.workdir is None else target
     target.setup()
     report = FuzzReport(target.name)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -900,6 +908,7 @@ def fuzz(target: FuzzTarget, cases: int, seed: int, *, max_failures_kept: int = 
     one()
     report.seconds = time.perf_counter() - t0
     report.peak_rss_growth_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+    report.rejected += target.state.get("inner_rejections", 0)  # strict codec errors, caught per call
     target.teardown()
     return report
 
@@ -944,6 +953,9 @@ def run(quick: bool) -> list[BenchResult]:
 
 
 def _main(argv: list[str]) -> int:
+    import warnings
+
+    warnings.simplefilter("ignore")  # torch's notes on odd pickle protocols etc.: the outcome is what counts
     name, cases, seed, out = argv[0], int(argv[1]), int(argv[2]), Path(argv[3])
     report = fuzz(TARGETS[name], cases, seed)
     out.write_text(json.dumps(report.as_dict()))
