@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
+import zlib
 
 __all__ = ["add_arguments", "main", "convert"]
 
@@ -30,9 +32,13 @@ def convert(input_path, out_bag, *, storage: str = "mcap", encoding: str = "evt3
     """Write the bag of a saved recording; returns events per camera and messages per topic."""
     from levstereo_core.bagio.writer import RecordingWriter
     from levstereo_core.sim.cli import _progress_bar
-    from levstereo_core.sim.export import SavedRecording, write_items
+    from levstereo_core.sim.export import SavedRecording, SavedRecordingError, write_items
 
-    recording = SavedRecording(input_path)
+    try:
+        recording = SavedRecording(input_path)
+    except (zipfile.BadZipFile, zlib.error, EOFError, KeyError) as exc:
+        # a truncated or damaged .npz fails inside numpy's lazy member reads with zipfile's own errors
+        raise SavedRecordingError(f"{input_path}: not a readable .npz file: {type(exc).__name__}: {exc}") from exc
     writer = RecordingWriter(out_bag, storage=storage, encoding=encoding, force=force, compress=compress,
                              time_offset_ns=recording.time_offset_ns)
     bar = _progress_bar(progress, recording.num_blocks, "convert synth")
