@@ -19,14 +19,22 @@ Clocks: ``write_events`` takes events in ROS time; the sensor time the encoders 
 ``t − time_offset_ns`` (ROS = sensor + offset). evt3 stores whole microseconds, so sensor times must be multiples
 of 1 µs for the bag to be lossless — anything else is refused with an error rather than silently rounded.
 
-Atomic output: everything is written into a hidden temporary directory beside the output; only a successful
-:meth:`RecordingWriter.close` renames it into place. An exception (or Ctrl-C) inside the ``with`` block, or a
-killed process, leaves no bag under the output name. An existing output is replaced only with ``force=True``.
+Atomic output: everything is written into a hidden temporary directory beside the output
+(``.<name>.<random>.partial``); only a successful :meth:`RecordingWriter.close` renames it into place. An exception
+(or Ctrl-C) inside the ``with`` block, or a killed process, leaves no bag under the output name. An existing output
+is replaced only with ``force=True``. A killed process cannot remove its temporary directory; the next writer of
+the same output removes those whose writing process (recorded in ``.owner``) no longer runs on this host — except
+one killed while swapping a ``force`` replacement into place, which still holds the previous bag (``.replaced``)
+and is left for the user.
 """
 from __future__ import annotations
 
+import glob
 import heapq
+import os
+import re
 import shutil
+import socket
 import tempfile
 from pathlib import Path
 
@@ -40,8 +48,20 @@ from levstereo_core.bagio import messages as m
 __all__ = ["RecordingWriter", "BagWriteError", "BagExistsError", "STORAGES", "ENCODINGS"]
 
 STORAGES = ("mcap", "sqlite3")
+OWNER_FILE = ".owner"  # "<pid> <host>" of the process writing a temporary directory
+REPLACED = ".replaced"  # the previous output, moved aside while a force=True replacement is installed
 ENCODINGS = ("evt3", "mono")
 CAMERAS = ("left", "right")
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
 
 
 class BagWriteError(ValueError):
@@ -126,7 +146,9 @@ class RecordingWriter:
         self._check_target()
         parent = self.out_path.parent
         parent.mkdir(parents=True, exist_ok=True)
+        self._remove_stale_partials()
         self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.out_path.name}.", suffix=".partial", dir=parent))
+        (self._tmp / OWNER_FILE).write_text(f"{os.getpid()} {socket.gethostname()}\n")
         # the bag directory inside the temporary one already has its final name, so the storage file inside
         # it (<name>.mcap / <name>.db3) and metadata.yaml are exactly what the final bag holds
         plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
@@ -162,6 +184,22 @@ class RecordingWriter:
             raise
         return self.out_path
 
+    def _remove_stale_partials(self) -> None:
+        """Delete the temporary directories of earlier writers of this output that were killed (see module doc)."""
+        name = self.out_path.name
+        own = re.compile(re.escape(f".{name}.") + r"[a-z0-9_]{8}" + re.escape(".partial"))  # mkdtemp's names
+        for tmp in self.out_path.parent.glob(f".{glob.escape(name)}.*.partial"):
+            if not own.fullmatch(tmp.name):
+                continue
+            try:
+                pid, host = (tmp / OWNER_FILE).read_text().split()
+                pid = int(pid)
+            except (OSError, ValueError):
+                continue  # not ours, or killed before it was claimed: leave it
+            if host != socket.gethostname() or _process_alive(pid) or (tmp / REPLACED).exists():
+                continue
+            shutil.rmtree(tmp, ignore_errors=True)
+
     def _install(self) -> None:
         assert self._tmp is not None
         built = self._tmp / self.out_path.name
@@ -169,7 +207,7 @@ class RecordingWriter:
         if self.out_path.exists() or self.out_path.is_symlink():
             if not self.force:
                 raise BagExistsError(f"{self.out_path} appeared while writing; pass force=True to overwrite it")
-            old = self._tmp / ".replaced"
+            old = self._tmp / REPLACED
             self.out_path.rename(old)
         try:
             built.rename(self.out_path)
