@@ -13,7 +13,7 @@ SUITES: dict[str, list[str]] = {
     "core": ["levstereo_core.bench.codecs", "levstereo_core.bench.history", "levstereo_core.bench.representations"],
     "hallucination": ["levstereo_core.bench.hallucination"],
     "backbones": ["levstereo_core.bench.backbones", "levstereo_core.bench.secff"],
-    "nodes": ["levstereo_core.bench.nodes"],
+    "nodes": ["levstereo_core.bench.nodes", "levstereo_core.bench.nodes_load"],
     "fuzz": ["levstereo_core.bench.fuzz"],
 }
 DEFAULT_SUITES = ["core", "hallucination", "backbones"]
