@@ -25,6 +25,7 @@ import io
 import os
 import pickle
 import pickletools
+import re
 import zipfile
 from collections import OrderedDict
 from collections.abc import Mapping
@@ -179,11 +180,63 @@ class Checkpoint:
         return None if value is None else int(value)
 
 
+# paragraphs of torch's weights-only error that only advise how to get past the protection (to load with
+# weights_only=False or to allow-list the global): wrong advice for a hostile file, left out of our message
+_TORCH_ADVICE = ("Weights only load failed", "Check the documentation", "In PyTorch 2.6")
+
+
 def _unpickler_reason(exc: Exception) -> str:
     """The specific part of torch's weights-only error (drops its generic advice to disable the protection)."""
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    specific = [ln for ln in lines if not ln.startswith(("Weights only load failed", "Check the documentation"))]
-    return " ".join(specific) or type(exc).__name__
+    kept = []
+    for paragraph in re.split(r"\n\s*\n", str(exc)):
+        text = " ".join(paragraph.split())
+        if "WeightsUnpickler error:" in text:
+            text = text.split("WeightsUnpickler error:", 1)[1]
+        elif any(advice in text for advice in _TORCH_ADVICE):
+            continue
+        text = text.split("Please use `torch.serialization", 1)[0].strip()
+        if text:
+            kept.append(text)
+    return " ".join(kept) or type(exc).__name__
+
+
+# globals every torch.save pickle uses, which weights-only loading accepts
+_SAFE_TORCH_GLOBALS = {"collections.OrderedDict", "torch._utils._rebuild_tensor_v2", "torch._utils._rebuild_parameter",
+                       "torch.FloatStorage", "torch.DoubleStorage", "torch.HalfStorage", "torch.LongStorage",
+                       "torch.IntStorage", "torch.ShortStorage", "torch.CharStorage", "torch.ByteStorage",
+                       "torch.BoolStorage", "torch.BFloat16Storage"}
+
+
+def _referenced_globals(path: Path) -> list[str]:
+    """``module.name`` of every global the file's pickles reference (read with pickletools, never executed)."""
+    if zipfile.is_zipfile(path):
+        try:
+            return list(torch.serialization.get_unsafe_globals_in_checkpoint(str(path)))
+        except Exception:  # noqa: BLE001 - torch's scan fails on what its unpickler fails on: scan data.pkl here
+            with zipfile.ZipFile(path) as zf:
+                name = next((n for n in zf.namelist() if n.endswith("data.pkl")), None)
+                return _pickled_globals(io.BytesIO(zf.read(name))) if name else []
+    return _pickled_globals(io.BytesIO(path.read_bytes()))  # from memory: a declared length is never allocated
+
+
+def _pickled_globals(f) -> list[str]:
+    """``module.name`` of every GLOBAL/INST/STACK_GLOBAL in the pickles of the binary stream ``f``."""
+    found, strings = [], []
+    for _ in range(16):  # a legacy file holds five pickles, then raw storage bytes
+        try:
+            for opcode, arg, _pos in pickletools.genops(f):
+                name = None
+                if opcode.name in ("GLOBAL", "INST"):
+                    name = arg.replace(" ", ".")
+                elif opcode.name == "STACK_GLOBAL" and len(strings) >= 2:  # protocol 4+: module, name pushed
+                    name = f"{strings[-2]}.{strings[-1]}"
+                elif isinstance(arg, str):
+                    strings.append(arg)
+                if name is not None and name not in found:
+                    found.append(name)
+        except Exception:  # noqa: BLE001 - the end of the pickles (or garbage): stop scanning
+            break
+    return found
 
 
 def _check_zip_entries(path: Path) -> None:
@@ -267,15 +320,14 @@ def _read(path: Path, map_location) -> Any:
         raise
     except pickle.UnpicklingError as exc:
         names = ""
-        if zipfile.is_zipfile(path):
-            try:  # lists GLOBAL opcodes by scanning the pickle; nothing is executed
-                unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(str(path))
-                allowed = {g[1] for g in _safe_globals() if isinstance(g, tuple)}
-                unsafe = [u for u in unsafe if u not in allowed]
-                if unsafe:
-                    names = f" It references code that weights-only loading refuses to run: {', '.join(unsafe)}."
-            except Exception:  # noqa: BLE001 - the scan is only for the message
-                pass
+        try:  # lists GLOBAL opcodes by scanning the pickle; nothing is executed
+            unsafe = _referenced_globals(path)
+            allowed = {g[1] for g in _safe_globals() if isinstance(g, tuple)} | _SAFE_TORCH_GLOBALS
+            unsafe = [u for u in unsafe if u not in allowed]
+            if unsafe:
+                names = f" It references code that weights-only loading refuses to run: {', '.join(unsafe)}."
+        except Exception:  # noqa: BLE001 - the scan is only for the message
+            pass
         raise CheckpointError(f"{path}: refusing to unpickle this checkpoint.{names} ({_unpickler_reason(exc)})") from None
     except Exception as exc:  # noqa: BLE001 - the weights-only unpickler fails on corrupt bytes with IndexError,
         # struct.error, AssertionError … as well as RuntimeError/EOFError: all mean the same to the caller
