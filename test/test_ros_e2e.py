@@ -13,7 +13,8 @@ import pytest
 
 from ros_harness import REPO, NodeProcess, Peer, fill_kernel_cache, private_domain
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+# the module fixture replays the whole bag (16 s on an idle machine); allow a loaded CI machine far more
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(900)]
 
 DOMAIN = private_domain(__name__)
 BAG = Path(os.environ.get("LEVSTEREO_SAMPLE_BAG", REPO / "bags" / "sample"))
@@ -48,7 +49,7 @@ def run(tmp_path_factory):
         replay = NodeProcess("replay_node", DOMAIN, out, params_files=[params], params={"replay.bag": str(BAG)})
         assert replay.wait_exit(120) == 0, replay.log[-3000:]
         assert "Traceback" not in replay.log
-        peer.wait_for(lambda: len(disparities) >= len(gt_stamps), 180, "a disparity per ground-truth frame")
+        peer.wait_for(lambda: len(disparities) >= len(gt_stamps), 420, "a disparity per ground-truth frame")
         nodes["evaluator"].wait_for_log(rf"{len(gt_stamps)} frames: 1PE")
         for node in nodes.values():
             node.assert_clean_exit()
