@@ -500,7 +500,6 @@ def _run_pointcloud(target, case):
     blob = np.frombuffer(data, np.uint8) if data_kind == "numpy" else (
         np.repeat(np.frombuffer(data, np.uint8), 2)[::2] if data_kind == "strided" else data)
     kw = dict(point_step=point_step, row_step=row_step, height=height, width=width, is_bigendian=big_endian)
-    expected_rows = None
     if call in ("read_fields", "read_fields_xyz"):
         cols = read_fields(fields, blob, names=("x", "y", "z") if call == "read_fields_xyz" else None, **kw)
         rows = {v.shape[0] for v in cols.values()}
