@@ -18,17 +18,22 @@ from levstereo_core.bench.timing import BenchResult
 SHM_PROFILE = Path(__file__).resolve().parents[2] / "config" / "fastdds_shm.xml"
 
 
-def _run(scenario: str, quick: bool, timeout_s: float) -> dict:
-    cmd = [sys.executable, "-m", "levstereo_ros.benchmark", scenario] + (["--quick"] if quick else [])
+def run_json_subprocess(cmd: list[str], what: str, timeout_s: float) -> dict:
+    """Run a ROS-side benchmark command (loopback DDS, the 64 MiB shared-memory profile) and return the last JSON
+    line it prints; a failure raises with the tail of its output."""
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     if "FASTRTPS_DEFAULT_PROFILES_FILE" not in env and SHM_PROFILE.exists():
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(SHM_PROFILE)  # 64 MiB shared memory (see the profile)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"node benchmark {scenario!r} failed (status {proc.returncode}):\n"
-                           f"{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+        raise RuntimeError(f"{what} failed (status {proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
     return json.loads(lines[-1])
+
+
+def _run(scenario: str, quick: bool, timeout_s: float) -> dict:
+    cmd = [sys.executable, "-m", "levstereo_ros.benchmark", scenario] + (["--quick"] if quick else [])
+    return run_json_subprocess(cmd, f"node benchmark {scenario!r}", timeout_s)
 
 
 def run(quick: bool) -> list[BenchResult]:

@@ -8,14 +8,12 @@ this needs the workspace environment (``. scripts/env.sh``; ``make bench`` sourc
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
-from pathlib import Path
+import subprocess
 
+from levstereo_core.bench.nodes import run_json_subprocess
 from levstereo_core.bench.timing import BenchResult
 
-SHM_PROFILE = Path(__file__).resolve().parents[2] / "config" / "fastdds_shm.xml"
 FULL = {"duration_s": 60.0, "rate": 20e6}
 QUICK = {"duration_s": 5.0, "rate": 2e6}
 
@@ -25,15 +23,7 @@ def run_load(duration_s: float, rate: float, timeout_s: float = 900.0, params: d
     cmd = [sys.executable, "-m", "levstereo_ros.load_benchmark", "--duration", str(duration_s), "--rate", str(rate)]
     for key, value in (params or {}).items():
         cmd += ["-p", f"{key}={json.dumps(value)}"]
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    if "FASTRTPS_DEFAULT_PROFILES_FILE" not in env and SHM_PROFILE.exists():
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(SHM_PROFILE)  # 64 MiB shared memory (see the profile)
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"load benchmark failed (status {proc.returncode}):\n{proc.stdout[-2000:]}\n"
-                           f"{proc.stderr[-2000:]}")
-    return json.loads(lines[-1])
+    return run_json_subprocess(cmd, "load benchmark", timeout_s)
 
 
 def run(quick: bool) -> list[BenchResult]:
