@@ -229,13 +229,13 @@ def texture_map(q_left, radius, grad, out):
 # ----------------------------------------------------------------------------------------------- cost
 @kernel
 def _pixel_cost_row(q_left, q_right_mirror, y, truncation, worst, d_offset, row):
-    """Per-pixel cost of row y: Σ_c min(|qL − qR|, T) for every (x, k) (uint16 (W, D)) of the candidates
+    """Per-pixel cost of row y: Σ_c min(|qL − qR|, T) for every (x, k) (uint8 (W, D)) of the candidates
     ``d = d_offset + k``; ``worst`` where x − d < 0.
 
-    Direct (unsigned) indexing instead of per-pixel slices: a slice is a new array object with reference
-    counting, which costs more than the arithmetic here; unsigned indices also need no wraparound check.
-    Channels go four at a time through one loop (fewer passes over the accumulator); their 4-sum fits a byte
-    because ``T ≤ ⌊255 / C⌋ ≤ 63`` whenever C ≥ 4.
+    The sum fits a byte because ``C · T ≤ C · ⌊255 / C⌋ ≤ 255`` (the caller guarantees it), so the row is
+    uint8: 32 candidates per 256-bit vector. Direct (unsigned) indexing instead of per-pixel slices: a slice
+    is a new array object with reference counting, which costs more than the arithmetic here; unsigned indices
+    also need no wraparound check. Channels go four at a time through one loop (fewer passes over the row).
     """
     H, C, W = q_left.shape
     D = row.shape[1]
@@ -256,58 +256,49 @@ def _pixel_cost_row(q_left, q_right_mirror, y, truncation, worst, d_offset, row)
                 r1 = q_right_mirror[y, c + 1, base + d]
                 r2 = q_right_mirror[y, c + 2, base + d]
                 r3 = q_right_mirror[y, c + 3, base + d]
-                # unsigned |a − b| = max − min keeps the arithmetic in 8/16-bit lanes
+                # unsigned |a − b| = max − min keeps the arithmetic in 8-bit lanes
                 a0 = min(np.uint8(max(l0, r0) - min(l0, r0)), t)
                 a1 = min(np.uint8(max(l1, r1) - min(l1, r1)), t)
                 a2 = min(np.uint8(max(l2, r2) - min(l2, r2)), t)
                 a3 = min(np.uint8(max(l3, r3) - min(l3, r3)), t)
-                row[x, d] = np.uint16(row[x, d] + np.uint8(np.uint8(a0 + a1) + np.uint8(a2 + a3)))
+                row[x, d] = np.uint8(row[x, d] + np.uint8(np.uint8(a0 + a1) + np.uint8(a2 + a3)))
         for c in range(C4, C):
             lv = q_left[y, c, x]
             for d in range(n_in):
                 rv = q_right_mirror[y, c, base + d]
                 a = np.uint8(max(lv, rv) - min(lv, rv))
-                row[x, d] = np.uint16(row[x, d] + min(a, t))
+                row[x, d] = np.uint8(row[x, d] + min(a, t))
         for d in range(n_in, np.uint64(D)):
-            row[x, d] = np.uint16(worst)
+            row[x, d] = np.uint8(worst)
 
 
 @kernel
-def _box_row(row, radius, out):
-    """Horizontal box sum (border replicated) of a (W, D) uint16 row into out (W, D) uint16."""
-    W, D = row.shape
+def _roll_window_row(pix, radius, run, vsum, slot, factor, out):
+    """Add one row to the rolling (2r+1)² window, in one pass over it.
+
+    The row's horizontal box sum (border replicated) of ``pix`` (W, D) uint8 replaces the oldest window row
+    ``slot`` (W, D) uint16: ``vsum += box − slot``, ``slot = box``, ``out = min(255, ⌊factor · vsum⌋)`` (W, D)
+    uint8. ``run`` (D,) uint16 is scratch for the running horizontal sum.
+    """
+    W, D = pix.shape
+    f = np.float32(factor)
     for d in range(D):
-        out[0, d] = 0
+        run[d] = 0
     for dx in range(-radius, radius + 1):
         xx = min(max(dx, 0), W - 1)
         for d in range(D):
-            out[0, d] = np.uint16(out[0, d] + row[xx, d])
-    for x in range(1, W):
+            run[d] = np.uint16(run[d] + pix[xx, d])
+    for x in range(W):
         xa = min(x + radius, W - 1)
         xs = max(x - radius - 1, 0)
+        step = x > 0  # the sum of x = 0 is the initial one
         for d in range(D):
-            out[x, d] = np.uint16(out[x - 1, d] + row[xa, d] - row[xs, d])
-
-
-@kernel
-def _add_rows(acc, add):
-    W, D = acc.shape
-    for x in range(W):
-        for d in range(D):
-            acc[x, d] = np.uint16(acc[x, d] + add[x, d])
-
-
-@kernel
-def _roll_rows(vsum, slot, new, factor, out):
-    """``vsum += new − slot``; ``slot = new``; ``out = min(255, factor · vsum)`` (uint8), in one pass."""
-    W, D = vsum.shape
-    f = np.float32(factor)
-    for x in range(W):
-        for d in range(D):
-            t = np.uint16(vsum[x, d] + new[x, d] - slot[x, d])
-            vsum[x, d] = t
-            slot[x, d] = new[x, d]
-            out[x, d] = np.uint8(min(np.float32(t) * f, np.float32(255.0)))
+            b = np.uint16(run[d] + pix[xa, d] - pix[xs, d]) if step else run[d]
+            run[d] = b
+            v = np.uint16(vsum[x, d] + b - slot[x, d])
+            vsum[x, d] = v
+            slot[x, d] = b
+            out[x, d] = np.uint8(min(np.float32(v) * f, np.float32(255.0)))
 
 
 @parallel_kernel
@@ -315,37 +306,37 @@ def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_b
     """Window cost: box sum over (2r+1)² of the per-pixel channel-summed truncated absolute differences.
 
     ``cost[y, x, d] = min(255, ⌊factor · Σ_window Σ_c min(|qL_c(x) − qR_c(x−d)|, T)⌋)`` (uint8); the window is
-    clipped (replicated) at the image border, candidates with ``x − d < 0`` get the worst cost. The window sum
-    must fit in uint16 (the caller guarantees ``(2r+1)² · C · T < 2^16``).
+    clipped (replicated) at the image border, candidates with ``x − d < 0`` get the worst cost. The per-pixel
+    sum must fit a byte and the window sum uint16 (the caller guarantees ``C · T ≤ 255`` and
+    ``(2r+1)² · C · T < 2^16``).
 
     Args: q_left (H, C, W), q_right_mirror (H, C, W + D_full) uint8; d_offset: disparity of candidate 0
     (candidates ``d_offset … d_offset + D − 1``, at most D_full − 1); cost (H, W, D) uint8 output.
     """
     H, W, D = cost.shape
     C = q_left.shape[1]
-    worst = np.uint16(truncation * C)
+    worst = np.uint8(truncation * C)
     n_blocks = (H + rows_per_block - 1) // rows_per_block
     n_ring = 2 * radius + 1
     for b in numba.prange(n_blocks):
         y_begin = b * rows_per_block
         y_end = min(H, y_begin + rows_per_block)
-        pix = np.empty((W, D), np.uint16)
-        box = np.empty((W, D), np.uint16)
-        ring = np.empty((n_ring, W, D), np.uint16)
+        pix = np.empty((W, D), np.uint8)
+        run = np.empty(D, np.uint16)
+        ring = np.zeros((n_ring, W, D), np.uint16)
         vsum = np.zeros((W, D), np.uint16)
+        scratch = np.empty((W, D), np.uint8)
         # window rows of y_begin − 1: y_begin − 1 − r … y_begin − 1 + r (clamped = replicated border); each output
         # row then rolls the window by one row
         for k in range(n_ring):
             yy = min(max(y_begin - 1 - radius + k, 0), H - 1)
             _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
-            _box_row(pix, radius, ring[k])
-            _add_rows(vsum, ring[k])
+            _roll_window_row(pix, radius, run, vsum, ring[k], factor, scratch)
         oldest = 0
         for y in range(y_begin, y_end):
             yy = min(y + radius, H - 1)
             _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
-            _box_row(pix, radius, box)
-            _roll_rows(vsum, ring[oldest], box, factor, cost[y])
+            _roll_window_row(pix, radius, run, vsum, ring[oldest], factor, cost[y])
             oldest = (oldest + 1) % n_ring
 
 

@@ -167,6 +167,8 @@ class ClassicalBackbone:
         C, H, W = left.shape
         if C < 1 or H < 1 or W < 1:
             raise StackError(f"stacks must be non-empty, got shape {left.shape}")
+        if C > 255:  # the per-pixel cost Σ_c of C channels of ⌊255 / C⌋ levels must fit a byte
+            raise StackError(f"stacks may have at most 255 channels, got {C}")
         left = np.ascontiguousarray(left, dtype=np.float32)
         right = np.ascontiguousarray(right, dtype=np.float32)
         return left, right
@@ -275,7 +277,7 @@ class ClassicalBackbone:
         The coarse pass matches block-averaged stacks with ``max_disparity / 4`` candidates; the range spans
         its confident disparities (0.5 … 99.5 % quantiles, ×4, left border excluded) and every hint, plus a
         margin of 6 px + 5 %.
-        Too little coarse content, or a range near the full one, gives the full range. Pixels whose true
+        Too little coarse content, or a range within 16 candidates of the full one, gives the full range. Pixels whose true
         disparity lies outside are rejected by the selection (winner on a cut edge), not given a wrong value.
         """
         cfg = self.config
@@ -316,7 +318,7 @@ class ClassicalBackbone:
         first = max(0, int(np.floor(lo - margin)))
         last = min(D, int(np.ceil(hi + margin)) + 1)
         count = -(-(last - first) // 16) * 16  # whole 16-lane vectors in the inner loops
-        if count >= 0.8 * D:
+        if count > D - 16:  # saves less than one 16-lane vector per pixel: not worth a cut edge
             return 0, D
         first = max(0, min(first, D - count))
         return first, count
