@@ -372,6 +372,22 @@ def _reset_winners(best_right, arg_right):
 
 
 @kernel
+def _right_winners(row, x, d_offset, best_right, arg_right):
+    """Fold the candidates of left pixel x (row (W, D) uint16) into the right-view winners: candidate k matches
+    right pixel ``x − d_offset − k``, stored mirrored at ``W−1−(x − d_offset − k)``, so the k run is contiguous."""
+    W, D = row.shape
+    base = np.uint64(W - 1 - x + d_offset)
+    n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
+    for d in range(n_in):
+        v = row[x, d]
+        j = base + d
+        b = best_right[j]
+        better = v < b
+        best_right[j] = v if better else b
+        arg_right[j] = np.uint16(d) if better else arg_right[j]
+
+
+@kernel
 def _row_winners(row, d_offset, best_left, best_right, arg_right):
     """Minima of one aggregated row (W, D) uint16: ``best_left[x] = min_k row[x, k]`` and the right-view winner
     ``arg_right[W−1−xr] = argmin_k row[xr + d_offset + k, k]`` (smallest k on ties, ``best_right`` its cost).
@@ -382,19 +398,11 @@ def _row_winners(row, d_offset, best_left, best_right, arg_right):
     W, D = row.shape
     _reset_winners(best_right, arg_right)
     for x in range(W):
-        base = np.uint64(W - 1 - x + d_offset)
-        n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
         m = np.uint16(0xFFFF)
         for d in range(D):
             m = min(m, row[x, d])
         best_left[x] = m
-        for d in range(n_in):
-            v = row[x, d]
-            j = base + d
-            b = best_right[j]
-            better = v < b
-            best_right[j] = v if better else b
-            arg_right[j] = np.uint16(d) if better else arg_right[j]
+        _right_winners(row, x, d_offset, best_right, arg_right)
 
 
 @kernel
@@ -541,6 +549,28 @@ def _fresh(vec):
 
 
 @kernel
+def _emit_pixel(total, y, x, scratch, second_half, d_offset, row, best_left, best_right, arg_right):
+    """Store the path sum ``scratch[5, 1 … D]`` of pixel (y, x) of one sweep.
+
+    First half: into ``total``. Second half: add ``total`` (the other sweep's paths) into the completed row,
+    and update the row's left minimum and right-view winners (see :func:`_row_winners`). A loop of its own:
+    with the aliasing ``total`` row in the path loop, LLVM would not vectorise it.
+    """
+    W, D = row.shape
+    if second_half:
+        m = np.uint16(0xFFFF)
+        for d in range(D):
+            v = np.uint16(total[y, x, d] + scratch[5, d + 1])
+            row[x, d] = v
+            m = min(m, v)
+        best_left[x] = m
+        _right_winners(row, x, d_offset, best_right, arg_right)
+    else:
+        for d in range(D):
+            total[y, x, d] = scratch[5, d + 1]
+
+
+@kernel
 def _sweep_rows_8(cost, total, y_first, n_rows, backward, second_half, p1_, p2_,
                   vert, diag_a, diag_b, mins, scratch, row, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
                   subpixel, best_left, best_right, arg_right, out):
@@ -609,27 +639,7 @@ def _sweep_rows_8(cost, total, y_first, n_rows, backward, second_half, p1_, p2_,
                 vert[0, x, d] = scratch[2, d]
                 diag_a[sa, d] = scratch[3, d]
                 diag_b[sb, d] = scratch[4, d]
-            # the sum goes to its target in a separate loop: with the aliasing total row in the main loop,
-            # LLVM would not vectorise it
-            if second_half:
-                base = np.uint64(W - 1 - x + d_offset)
-                n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
-                m = np.uint16(0xFFFF)
-                for d in range(D):
-                    v = np.uint16(total[y, x, d] + scratch[5, d + 1])
-                    row[x, d] = v
-                    m = min(m, v)
-                best_left[x] = m
-                for d in range(n_in):  # right-view winners (see _row_winners)
-                    v = row[x, d]
-                    j = base + d
-                    b = best_right[j]
-                    better = v < b
-                    best_right[j] = v if better else b
-                    arg_right[j] = np.uint16(d) if better else arg_right[j]
-            else:
-                for d in range(D):
-                    total[y, x, d] = scratch[5, d + 1]
+            _emit_pixel(total, y, x, scratch, second_half, d_offset, row, best_left, best_right, arg_right)
             mins[0, x] = n_v
             mins[1, sa] = n_a
             mins[2, sb] = n_b
@@ -647,7 +657,7 @@ def _sweep_rows_4(cost, total, y_first, n_rows, backward, second_half, p1_, p2_,
     """4-path version of :func:`_sweep_rows`: the horizontal and the vertical path of the sweep side.
 
     The vertical path is double-buffered by row parity (``vert[(y+1) & 1]`` → ``vert[y & 1]``, the same rule
-    for both sweep directions), and each half has its own fused loop, so every pixel is one pass over D.
+    for both sweep directions); ``scratch`` rows 0–1 are the horizontal ping-pong.
     """
     H, W, D = cost.shape
     p1 = np.uint16(p1_)
@@ -670,6 +680,8 @@ def _sweep_rows_4(cost, total, y_first, n_rows, backward, second_half, p1_, p2_,
             mv2 = np.uint16(m_v + p2)
             n_h = np.uint16(0xFFFF)
             n_v = np.uint16(0xFFFF)
+            # Two copies of the path loop, one per half, each fused into one pass over D: with the (loop-invariant)
+            # half test inside one loop LLVM neither unswitches nor vectorises it (measured 4.6× slower).
             if second_half:
                 m = np.uint16(0xFFFF)
                 for d in range(1, D + 1):
@@ -686,15 +698,7 @@ def _sweep_rows_4(cost, total, y_first, n_rows, backward, second_half, p1_, p2_,
                     row[x, d - 1] = t
                     m = min(m, t)
                 best_left[x] = m
-                base = np.uint64(W - 1 - x + d_offset)
-                n_in = np.uint64(min(D, max(0, x - d_offset + 1)))
-                for d in range(n_in):  # right-view winners (see _row_winners)
-                    v = row[x, d]
-                    j = base + d
-                    b = best_right[j]
-                    better = v < b
-                    best_right[j] = v if better else b
-                    arg_right[j] = np.uint16(d) if better else arg_right[j]
+                _right_winners(row, x, d_offset, best_right, arg_right)
             else:
                 for d in range(1, D + 1):
                     c = np.uint16(cost[y, x, d - 1])
