@@ -51,6 +51,17 @@ class EncodeError(CodecError):
     """Events cannot be represented in the requested encoding (out-of-range coordinates, time order …)."""
 
 
+def check_encodable(events, width: int, height: int) -> None:
+    """Raise :class:`EncodeError` unless every event lies on the ``width``×``height`` sensor with polarity 0/1."""
+    bad = np.flatnonzero((events.x >= width) | (events.y >= height))
+    if bad.size:
+        i = int(bad[0])
+        raise EncodeError(f"{bad.size} events outside the {width}x{height} sensor "
+                          f"(first at index {i}: x={int(events.x[i])}, y={int(events.y[i])})")
+    if np.any((events.p != 0) & (events.p != 1)):
+        raise EncodeError("polarity must be 0 or 1")
+
+
 @dataclass(frozen=True, eq=False)
 class Triggers:
     """External trigger events (evt3 ``EXT_TRIGGER``), struct of arrays.

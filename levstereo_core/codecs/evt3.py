@@ -44,8 +44,7 @@ import numpy as np
 from levstereo_core.codecs.base import (
     C_EVENTS, C_JITTER, C_OUT_OF_RANGE, C_STARTUP, C_TRAILING, C_TRIGGERS, C_UNSUPPORTED, C_WRAPS, N_COUNTERS,
     DecodeUntilResult, DecoderStats, EncodeError, EncodedPacket, MalformedPayloadError, Triggers, _NO_TRIGGERS,
-    add_counters,
-    as_byte_array, word_view,
+    add_counters, as_byte_array, check_encodable, word_view,
 )
 from levstereo_core.events import Events
 from levstereo_core.jit import kernel
@@ -540,13 +539,7 @@ class Evt3Encoder:
         n = len(events)
         if n == 0:
             return b""
-        bad = np.flatnonzero((events.x >= self.width) | (events.y >= self.height))
-        if bad.size:
-            i = int(bad[0])
-            raise EncodeError(f"{bad.size} events outside the {self.width}x{self.height} sensor "
-                              f"(first at index {i}: x={int(events.x[i])}, y={int(events.y[i])})")
-        if np.any((events.p != 0) & (events.p != 1)):
-            raise EncodeError("polarity must be 0 or 1")
+        check_encodable(events, self.width, self.height)
         t_us = events.t // self.time_multiplier
         if int(t_us[0]) < 0:
             raise EncodeError(f"evt3 cannot encode negative times (t = {int(events.t[0])} ns)")

@@ -33,7 +33,8 @@ import numpy as np
 
 from levstereo_core.codecs.base import (
     N_COUNTERS, C_EVENTS, C_OUT_OF_RANGE, C_TRAILING, DecodeUntilResult, DecoderStats, EncodeError,
-    EncodedPacket, MalformedPayloadError, Triggers, add_counters, as_byte_array, word_view,
+    EncodedPacket, MalformedPayloadError, Triggers, add_counters, as_byte_array, check_encodable,
+    word_view,
 )
 from levstereo_core.events import Events
 from levstereo_core.jit import kernel
@@ -259,13 +260,7 @@ class MonoEncoder:
         n = len(events)
         if n == 0:
             return EncodedPacket(b"", self.last_time_base)
-        bad = np.flatnonzero((events.x >= self.width) | (events.y >= self.height))
-        if bad.size:
-            i = int(bad[0])
-            raise EncodeError(f"{bad.size} events outside the {self.width}x{self.height} sensor "
-                              f"(first at index {i}: x={int(events.x[i])}, y={int(events.y[i])})")
-        if np.any((events.p != 0) & (events.p != 1)):
-            raise EncodeError("polarity must be 0 or 1")
+        check_encodable(events, self.width, self.height)
         t_min = int(events.t.min())
         t_max = int(events.t.max())
         if t_min < 0:
