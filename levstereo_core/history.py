@@ -133,20 +133,14 @@ def _merge_into(ax, ay, at, ap, bx, by, bt, bp, ox, oy, ot, op, o):
             op[o] = ap[i]
             i += 1
         o += 1
-    while i < na:
-        ox[o] = ax[i]
-        oy[o] = ay[i]
-        ot[o] = at[i]
-        op[o] = ap[i]
-        i += 1
-        o += 1
-    while j < nb:
-        ox[o] = bx[j]
-        oy[o] = by[j]
-        ot[o] = bt[j]
-        op[o] = bp[j]
-        j += 1
-        o += 1
+    # one run is used up: the rest of the other is a block copy
+    for rx, ry, rt, rp, k, n in ((ax, ay, at, ap, i, na), (bx, by, bt, bp, j, nb)):
+        m = n - k
+        ox[o:o + m] = rx[k:n]
+        oy[o:o + m] = ry[k:n]
+        ot[o:o + m] = rt[k:n]
+        op[o:o + m] = rp[k:n]
+        o += m
     return o
 
 
