@@ -1,5 +1,10 @@
 """replay_node: play a rosbag2 recording (mcap or sqlite3, read with rosbags) onto live topics.
 
+The bag is opened with the core's checked reader (``levstereo_core.bagio.open_recording``): declared lengths and
+offsets are checked against the file before rosbags reads them, so a truncated or corrupt bag is refused at start
+with one error line naming the file (exit status 2), and damage found while playing (a corrupt chunk, a sqlite
+error) stops the playback with one error line naming the bag (exit status 1) — never a traceback.
+
 Messages are published as the recorded CDR bytes (no deserialisation), paced in real time or at ``rate``
 times real time, from ``start_offset_s`` to ``end_offset_s`` into the recording, optionally in a loop. ``/clock``
 (rosgraph_msgs/Clock) carries the recording time so that nodes started with ``use_sim_time:=true`` see the
@@ -99,7 +104,9 @@ class ReplayNode(Node):
         self.done = Future()
         self.exit_status = 0
         self.published = 0
+        self._count = 0  # published in the current pass
         self.loops = 0
+        self._recording = None
         self._stop = threading.Event()
         self._reader = self._open_reader(cfg.bag)
         self._outputs: dict[str, tuple] = {}  # connection id -> (publisher, output topic, msgtype, latched)
@@ -115,19 +122,35 @@ class ReplayNode(Node):
 
     # ------------------------------------------------------------------------------------------- set-up
     def _open_reader(self, path: str):
-        from rosbags.highlevel import AnyReader, AnyReaderError
-
-        from levstereo_core.msgdefs import typestore
+        from levstereo_core.bagio import BagReadError, open_recording
 
         try:
-            reader = AnyReader([Path(path)], default_typestore=typestore())
-            reader.open()
-        except (AnyReaderError, FileNotFoundError, ValueError) as exc:
-            raise ConfigError(f"cannot open recording {path!r}: {exc}") from exc
+            self._recording = open_recording(path)
+        except BagReadError as exc:
+            raise ConfigError(f"replay.bag {path!r} cannot be played: {exc}") from exc
+        # Playback needs the raw CDR of chosen connections between two times, which the Recording's public
+        # API (decoded core types) does not offer: its rosbags reader, opened after the bounds checks, is used.
+        reader = self._recording._reader
         if not reader.is2:
-            reader.close()
+            self._recording.close()
             raise ConfigError(f"{path!r} is a ROS 1 bag; replay_node plays rosbag2 recordings")
         return reader
+
+    def _messages(self, **kwargs):
+        """``reader.messages(**kwargs)``, a storage error (corrupt chunk, zstd, sqlite) raised as
+        :class:`BagReadError` naming the bag."""
+        from levstereo_core.bagio import BagReadError
+
+        messages = self._reader.messages(**kwargs)
+        while True:
+            try:
+                item = next(messages)
+            except StopIteration:
+                return
+            except Exception as exc:  # noqa: BLE001 - rosbags, sqlite3, zstd and struct raise their own types
+                raise BagReadError(f"{self.config.bag}: cannot read the messages (corrupt or truncated bag): "
+                                   f"{type(exc).__name__}: {exc}") from exc
+            yield item
 
     def _make_publishers(self) -> None:
         wanted = set(self.config.topics)
@@ -181,8 +204,13 @@ class ReplayNode(Node):
 
     # ------------------------------------------------------------------------------------------- playback
     def _play_safely(self) -> None:
+        from levstereo_core.bagio import BagReadError
+
         try:
             self._play()
+        except BagReadError as exc:
+            self.get_logger().error(f"playback stopped after {self.published + self._count} messages: {exc}")
+            self.exit_status = 1
         except Exception as exc:  # the node must exit with a reason, never hang
             self.get_logger().error(f"playback failed: {exc!r}")
             self.exit_status = 1
@@ -224,20 +252,21 @@ class ReplayNode(Node):
         latched = [c for c in connections if self._outputs[c.id][3]]
         if latched and start > reader.start_time:
             # Latched state recorded before the start offset (e.g. /tf_static at t = 0) is still in force.
-            for conn, _t, raw in reader.messages(connections=latched, start=reader.start_time, stop=start):
+            for conn, _t, raw in self._messages(connections=latched, start=reader.start_time, stop=start):
                 self._outputs[conn.id][0].publish(bytes(raw))
         while True:
             wall_t0 = time.perf_counter()
             last_clock = [-1e9]
             self._publish_clock(start)
-            count = 0
-            for conn, t_ns, raw in reader.messages(connections=connections, start=start, stop=stop):
+            self._count = 0
+            for conn, t_ns, raw in self._messages(connections=connections, start=start, stop=stop):
                 due = wall_t0 + (t_ns - start) / 1e9 / cfg.rate
                 if not self._sleep_until(due, start, wall_t0, last_clock):
                     return
                 pub = self._outputs[conn.id][0]
                 pub.publish(bytes(raw))
-                count += 1
+                self._count += 1
+            count, self._count = self._count, 0
             self.published += count
             if not cfg.loop or count == 0:
                 break
@@ -255,7 +284,8 @@ class ReplayNode(Node):
         self._stop.set()
         self._thread.join(timeout=5.0)
         try:
-            self._reader.close()
+            if self._recording is not None:
+                self._recording.close()
         except Exception:
             pass
 

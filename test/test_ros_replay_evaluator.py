@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import signal
 import time
 
@@ -109,6 +110,91 @@ def test_replay_bad_bag_is_a_clear_error(tmp_path):
     rc = node.wait_exit(timeout=30)
     assert rc == 2
     assert "missing_bag" in node.log and "does not exist" in node.log
+
+
+def _damaged_copy(bag, out, damage):
+    """A copy of a one-file rosbag2 folder whose storage file went through ``damage(bytes) -> bytes``."""
+    storage = next(p for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+    out.mkdir()
+    (out / "metadata.yaml").write_bytes((bag / "metadata.yaml").read_bytes())
+    (out / storage.name).write_bytes(damage(storage.read_bytes()))
+    return out / storage.name
+
+
+def _break_a_record_in_the_chunk(data: bytes, message: int = 50) -> bytes:
+    """Set the length of the ``message``-th message record inside the first (uncompressed) MCAP chunk to 2^40:
+    the file's structure, summary and chunk index stay intact, so the damage shows only when the chunk is read."""
+    import struct
+
+    from mcap.reader import make_reader
+    import io
+
+    chunk = make_reader(io.BytesIO(data)).get_summary().chunk_indexes[0]
+    assert chunk.compression == ""
+    pos = chunk.chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4  # opcode, length, start, end, size, crc
+    pos += 4 + struct.unpack_from("<I", data, pos)[0] + 8  # compression string, records length
+    seen = 0
+    while True:
+        opcode, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        if opcode == 0x05:  # Message
+            seen += 1
+            if seen == message:
+                return data[:pos + 1] + struct.pack("<Q", 2**40) + data[pos + 9:]
+        pos += 9 + length
+
+
+def _cut(data: bytes) -> bytes:
+    return data[: len(data) * 6 // 10]
+
+
+def _huge_header(data: bytes) -> bytes:
+    """Set the length of the MCAP header record (the first record) to 2^40: rosbags reads the header with one
+    ``file.read(length)`` when it opens the bag, which tries to allocate 1 TiB (a MemoryError, formerly a
+    traceback of replay_node)."""
+    import struct
+
+    assert data[8] == 0x01  # after the 8-byte magic: the header record
+    return data[:9] + struct.pack("<Q", 2**40) + data[17:]
+
+
+@pytest.mark.parametrize("storage, damage, reason", [
+    ("mcap", _cut, r"end magic is invalid"),  # a copy interrupted, a full disk
+    ("sqlite3", _cut, r"database disk image is malformed"),
+    ("mcap", _huge_header, r"corrupt or truncated bag file: header record \(opcode 0x01\) at byte 8 declares "
+                           r"1099511627776 bytes"),
+], ids=["mcap-cut", "sqlite3-cut", "mcap-1TiB-header"])
+def test_replay_truncated_or_corrupt_bag_is_refused_with_one_clear_error(tmp_path, storage, damage, reason):
+    """A bag cut at 60 %, or whose header record claims 1 TiB: refused at start by the core's checked reader
+    (before rosbags allocates what a length field claims), one error line naming the bag and the damage, exit
+    status 2, no traceback."""
+    bag = tmp_path / f"whole_{storage}"
+    _write_bag(bag, n=400, storage=storage)
+    bad = _damaged_copy(bag, tmp_path / f"bad_{storage}", damage)
+    node = NodeProcess("replay_node", DOMAIN, tmp_path, node_name=f"replay_bad_{storage}",
+                       params={"replay.bag": str(bad.parent)})
+    assert node.wait_exit(timeout=30) == 2, node.log
+    errors = [line for line in node.log.splitlines() if "[ERROR]" in line]
+    assert len(errors) == 1, node.log
+    assert "cannot be played" in errors[0] and str(bad.parent) in errors[0], errors[0]
+    assert re.search(reason, errors[0]), errors[0]
+    assert "Traceback" not in node.log
+
+
+def test_replay_damage_found_while_playing_stops_with_one_clear_error(peer, tmp_path):
+    """A record inside a chunk claims 1 TiB (the file's index is intact, so the bag opens): the playback stops
+    when it reaches the chunk, with one error line naming the bag and exit status 1 — no traceback, no attempt
+    to allocate the claimed size."""
+    bag = tmp_path / "whole"
+    _write_bag(bag, n=400)
+    broken = _damaged_copy(bag, tmp_path / "broken", _break_a_record_in_the_chunk)
+    node = NodeProcess("replay_node", DOMAIN, tmp_path, node_name="replay_broken",
+                       params={"replay.bag": str(broken.parent), "replay.rate": 10.0})
+    assert node.wait_exit(timeout=30) == 1, node.log
+    errors = [line for line in node.log.splitlines() if "[ERROR]" in line]
+    assert len(errors) == 1, node.log
+    assert "playback stopped" in errors[0] and "cannot read the messages" in errors[0], errors[0]
+    assert str(broken.parent) in errors[0]
+    assert "Traceback" not in node.log and "end of recording" not in node.log
 
 
 def _gt_image(values, stamp_ns):
