@@ -5,11 +5,24 @@
   SIGINT and check that it exited cleanly.
 - :class:`Peer` — an rclpy node in a context of its own, spun in a background thread, with ``publisher`` /
   ``collect`` helpers and waits on subscriber / publisher counts instead of fixed sleeps.
+- :func:`reserve_domain` — a ROS domain id that no other process on this machine uses while the caller runs.
+
+Why domains are reserved: everything here talks DDS on loopback in a private ``ROS_DOMAIN_ID``, and several
+test runs, benchmarks and demos share one machine. Two of them in the same domain see each other's topics (the
+end-to-end test then got another run's 160x120 camera infos and events: its fusion_node kept resetting and
+stopped serving after the replay). A domain id picked from a hash and the process id is unique within one
+process only; :func:`reserve_domain` holds a lock file per domain for the caller's lifetime and skips domains
+whose DDS ports are bound already (by a process that does not take the locks).
 """
 from __future__ import annotations
 
 import atexit
+import errno
+import fcntl
+import hashlib
 import os
+import socket
+import tempfile
 import re
 import signal
 import subprocess
@@ -25,6 +38,83 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 _LIVE: "weakref.WeakSet" = None  # type: ignore[assignment]
+
+# Domains 1..100: Fast DDS's ports for domain d are 7400 + 250 d + offsets, all below Linux's ephemeral range
+# (32768 and up), where any process's outgoing sockets could take them. 0 is everybody's default.
+DOMAIN_IDS = range(1, 101)
+_PORT_BASE, _DOMAIN_GAIN, _PARTICIPANT_GAIN = 7400, 250, 2
+_UNICAST_OFFSETS = (10, 11)  # metatraffic and user unicast of participant 0; participant k adds 2k
+_reserved: dict[str, tuple[int, int]] = {}  # key -> (domain, fd of its held lock file)
+_reserve_lock = threading.Lock()
+
+
+def domain_lock_dir() -> Path:
+    """Where the per-domain lock files live (``LEVSTEREO_DOMAIN_LOCK_DIR``, default ``<tmp>/levstereo_ros_domains``)."""
+    return Path(os.environ.get("LEVSTEREO_DOMAIN_LOCK_DIR", Path(tempfile.gettempdir()) / "levstereo_ros_domains"))
+
+
+def domain_in_use(domain_id: int, participants: int = 8) -> bool:
+    """Whether a DDS participant on this machine holds one of the first ``participants`` unicast ports of
+    ``domain_id`` (every Fast DDS participant binds 7400 + 250 d + 10 + 2 k and + 11, k = its participant id,
+    the lowest free one)."""
+    for k in range(participants):
+        for offset in _UNICAST_OFFSETS:
+            port = _PORT_BASE + _DOMAIN_GAIN * int(domain_id) + offset + _PARTICIPANT_GAIN * k
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                try:
+                    sock.bind(("0.0.0.0", port))
+                except OSError as exc:
+                    if exc.errno == errno.EADDRINUSE:
+                        return True
+                    raise
+    return False
+
+
+def reserve_domain(key: str = "") -> int:
+    """A ROS domain id (in :data:`DOMAIN_IDS`) for ``key`` that no other process on this machine uses.
+
+    The search starts at a domain derived from ``key`` and goes on in order. A domain is taken when this process
+    gets the exclusive lock of its lock file (``flock``, released by the kernel when the process ends, even when
+    it is killed) and none of its DDS ports is bound. The lock is held until :func:`release_domain` or the end
+    of the process; the same ``key`` gets the same domain again. Raises RuntimeError when every domain is
+    taken."""
+    with _reserve_lock:
+        if key in _reserved:
+            return _reserved[key][0]
+        held = {d for d, _ in _reserved.values()}
+        lock_dir = domain_lock_dir()
+        lock_dir.mkdir(parents=True, exist_ok=True)
+        ids = list(DOMAIN_IDS)
+        start = int(hashlib.sha1(key.encode()).hexdigest(), 16) % len(ids)
+        for domain in ids[start:] + ids[:start]:
+            if domain in held:
+                continue
+            fd = os.open(lock_dir / f"{domain}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                continue  # another process holds it
+            try:
+                busy = domain_in_use(domain)
+            except OSError:
+                busy = True  # cannot tell: leave it
+            if busy:
+                os.close(fd)  # used by something that takes no lock
+                continue
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} {key}\n".encode())
+            _reserved[key] = (domain, fd)
+            return domain
+    raise RuntimeError(f"no free ROS domain in {DOMAIN_IDS.start}..{DOMAIN_IDS.stop - 1} (lock files in {lock_dir})")
+
+
+def release_domain(key: str = "") -> None:
+    """Give back the domain reserved for ``key`` (no-op when none is)."""
+    with _reserve_lock:
+        entry = _reserved.pop(key, None)
+    if entry is not None:
+        os.close(entry[1])
 
 
 def _die_with_parent() -> None:

@@ -1,6 +1,8 @@
 """Helpers for the topic-level tests: node processes, a test-side ROS node, discovery waits.
 
-- :func:`private_domain` — a ROS_DOMAIN_ID of the test module's own (loopback discovery only).
+- :func:`private_domain` — a ROS_DOMAIN_ID of the test module's own (loopback discovery only), reserved
+  machine-wide (:func:`levstereo_ros.launch.reserve_domain`): no other test run, benchmark or demo on the
+  machine uses it while this process runs.
 - :class:`NodeProcess`, :class:`Peer` — from :mod:`levstereo_ros.launch` (shared with the demo and the node
   benchmarks): start ``lib/levstereo_ros/<node>`` (what ``ros2 run levstereo_ros <node>`` runs) with parameters
   and remappings in that domain, capture its log, stop it with SIGINT and assert a clean exit; the test's own
@@ -8,16 +10,16 @@
 """
 from __future__ import annotations
 
-import hashlib
-import os
-
-from levstereo_ros.launch import REPO, NodeProcess, Peer, node_executable, ros_env  # noqa: F401
+from levstereo_ros.launch import (REPO, NodeProcess, Peer, node_executable, reserve_domain,  # noqa: F401
+                                  ros_env)
 
 
 def private_domain(module_name: str) -> int:
-    """A domain id in [1, 100] from the module name and the process id (parallel runs do not collide)."""
-    h = int(hashlib.sha1(module_name.encode()).hexdigest(), 16)
-    return 1 + (h + os.getpid() * 7) % 100
+    """A domain id in [1, 100] of this module's own: held (a lock file) until the test process ends, different
+    from every other module's and from every domain another process on the machine uses. (A hash of the module
+    name and the process id was unique within one run only: a concurrent run or benchmark could share the
+    domain, and the end-to-end test then stalled on the other run's traffic.)"""
+    return reserve_domain(f"test:{module_name}")
 
 
 def fill_kernel_cache(methods=("bth",)) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,11 @@ def run(tmp_path_factory):
         replay = NodeProcess("replay_node", DOMAIN, out, params_files=[params], params={"replay.bag": str(BAG)})
         assert replay.wait_exit(120) == 0, replay.log[-3000:]
         assert "Traceback" not in replay.log
-        peer.wait_for(lambda: len(disparities) >= len(gt_stamps), 420, "a disparity per ground-truth frame")
+        try:
+            peer.wait_for(lambda: len(disparities) >= len(gt_stamps), 420, "a disparity per ground-truth frame")
+        except AssertionError as exc:  # say why: the nodes' logs (foreign traffic shows as resets, 160x120 ...)
+            logs = "\n".join(f"--- {name}:\n{node.log[-2500:]}" for name, node in nodes.items())
+            raise AssertionError(f"{exc} ({len(disparities)} of {len(gt_stamps)}; domain {DOMAIN})\n{logs}") from None
         nodes["evaluator"].wait_for_log(rf"{len(gt_stamps)} frames: 1PE")
         for node in nodes.values():
             node.assert_clean_exit()
@@ -76,6 +81,10 @@ def test_evaluator_outputs_cover_every_ground_truth_frame(run):
         assert all(np.isfinite(values))
     assert 0 <= summary["mean"]["2PE"] <= summary["mean"]["1PE"] <= 100
     assert "packets lost 0" in run["nodes"]["fusion"].log  # nothing dropped on the way: the check below is exact
+    # one recording, one timeline, one camera pair: a reset or a second sensor size would mean traffic from
+    # elsewhere in the domain (how this test once stalled, see ros_harness.private_domain)
+    assert "histories reset" not in run["nodes"]["fusion"].log
+    assert len(set(re.findall(r"calibration (\d+x\d+)", run["nodes"]["fusion"].log))) == 1
 
 
 def test_online_disparities_equal_the_offline_pipeline(run):
