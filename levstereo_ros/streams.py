@@ -9,6 +9,10 @@ wrong instead of raising:
   decoders skip and count), reported;
 - ``seq`` gaps (lost packets) are counted; a packet that turns up later inside a counted gap (reordered in
   transit) is counted in ``seq_gaps_filled``, so packets really lost = ``seq_gaps`` − ``seq_gaps_filled``;
+- an exact duplicate of one of the last :data:`DUPLICATE_WINDOW` packets taken (same ``seq``, stamp, format,
+  ``time_base`` and payload bytes: delivered twice, or resent by a driver) is dropped and counted in
+  ``duplicate_packets`` — merging it would store its events twice. A packet with a ``seq`` seen before but other
+  content is no duplicate: it goes through the rules below;
 - a packet whose ``seq`` and stamp are both behind the newest (reordered or late) is decoded and handed on as
   late events (mono packets are self-contained) — except in a stateful encoding (evt3), where decoding it out
   of order would corrupt the decoder's time state: it is dropped and counted;
@@ -24,8 +28,10 @@ with its stamp for the clock sync.
 """
 from __future__ import annotations
 
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from levstereo_core.codecs import CodecError, UnknownEncodingError, make_decoder
 from levstereo_core.events import Events, concatenate
@@ -38,6 +44,10 @@ _STAT_PROBLEMS = (  # DecoderStats counter -> (problem key, text)
 # encodings whose decoder carries time state from packet to packet: a packet cannot be decoded out of order
 STATEFUL_ENCODINGS = frozenset({"evt3"})
 MISSING_KEPT = 1024  # most recent lost seq numbers remembered, to recognise a packet that was only late
+# Packets kept (by reference: their payload views keep the received message alive) to recognise an exact
+# duplicate: at 1 ms packets the last 64 ms of a stream. A duplicate arriving later than that counts as an
+# out-of-order packet.
+DUPLICATE_WINDOW = 64
 
 
 @dataclass
@@ -55,6 +65,7 @@ class Run:
     last_event_offset_ns: int = 0  # last event time minus the first packet's first event time
     problems: list[tuple[str, str, int]] = field(default_factory=list)  # (counter key, reason, amount)
     refused: int = 0
+    duplicates: int = 0  # exact duplicates dropped (not in ``packets``, not in ``refused``)
     _fields: list = field(default_factory=list, repr=False)
 
 
@@ -69,7 +80,9 @@ class PacketStream:
         self._last_seq: int | None = None
         self._last_stamp: int | None = None
         self._missing: deque[int] = deque(maxlen=MISSING_KEPT)  # seq numbers counted as lost
+        self._recent: OrderedDict[int, object] = OrderedDict()  # seq -> the packet taken (duplicate check)
         self.packets = 0
+        self.duplicates = 0
         self.events = 0
 
     def reset(self) -> None:
@@ -79,8 +92,24 @@ class PacketStream:
         self._last_seq = None
         self._last_stamp = None
         self._missing.clear()
+        self._recent.clear()
 
     # ------------------------------------------------------------------------------------------ checks
+    def _is_duplicate(self, f) -> bool:
+        """Whether ``f`` repeats a recently taken packet exactly (same seq, stamp, format, time base, payload)."""
+        seen = self._recent.get(int(f.seq))
+        if seen is None:
+            return False
+        return (int(seen.stamp_ns) == int(f.stamp_ns) and int(seen.time_base) == int(f.time_base)
+                and (seen.encoding, int(seen.width), int(seen.height)) == (f.encoding, int(f.width), int(f.height))
+                and len(seen.payload) == len(f.payload) and np.array_equal(seen.payload, f.payload))
+
+    def _remember(self, f) -> None:
+        self._recent[int(f.seq)] = f
+        self._recent.move_to_end(int(f.seq))
+        while len(self._recent) > DUPLICATE_WINDOW:
+            self._recent.popitem(last=False)
+
     def _reset_reason(self, f) -> str:
         """Why this packet starts the stream over (stamp jumped back, or a restarted driver), or ''."""
         stamp, seq = int(f.stamp_ns), int(f.seq)
@@ -171,6 +200,12 @@ class PacketStream:
         runs: list[Run] = []
         run = Run()
         for f in fields_list:
+            if self._is_duplicate(f):  # before the other rules: an exact repeat never resets nor counts as late
+                run.duplicates += 1
+                self.duplicates += 1
+                run.problems.append(("duplicate_packets", f"{self.name}: packet seq {int(f.seq)} received twice "
+                                     "(same stamp and payload); the copy is dropped", 1))
+                continue
             reason = self._reset_reason(f)
             if reason:
                 self._decode(run)
@@ -197,9 +232,10 @@ class PacketStream:
                 run.problems.append(("format_changes", f"{self.name}: stream changed from {key_before} to "
                                                        f"{self._key}", 1))
             run._fields.append(f)
+            self._remember(f)
         self._decode(run)
         runs.append(run)
-        return [r for r in runs if r.packets or r.problems or r.reset or r.refused]
+        return [r for r in runs if r.packets or r.problems or r.reset or r.refused or r.duplicates]
 
     def accept(self, fields, expected_size: tuple[int, int] | None = None) -> Run:
         """One packet (a batch of one): its single run (empty events if it was refused)."""
