@@ -11,8 +11,11 @@ every scan (``serve_on_scan``). Outputs: ``disparity`` (stereo_msgs/DisparityIma
 Each request runs exactly ``levstereo_core.pipeline`` — ``window_from_history`` on both histories, then
 ``FusionPipeline.run`` with the latest scan at or before t_d from a ``ScanBuffer`` — so online results equal
 ``levstereo eval`` offline. Ingestion (one callback group per camera, numba decoders without the GIL) never
-waits for inference, which runs in its own thread; a request first waits (at most ``wait_for_events_ms``) until
-both streams have passed t_d. Unservable requests are refused with a logged reason and a counter.
+waits for inference, which runs in its own thread. A request waits (at most ``wait_for_events_ms``) until both
+streams have passed t_d, without holding up the requests whose data are there (``request_queue.RequestQueue``).
+Unservable requests are refused with a logged reason and a counter. The timers on the steady clock (diagnostics, and the request timer unless
+``use_sim_time``) run in threads of their own, so a flood of packet callbacks cannot delay them; every timer
+counts the ticks it missed.
 """
 from __future__ import annotations
 
@@ -52,8 +55,10 @@ from levstereo_ros.conversions import (ConversionError, array_to_image, camera_i
                                        stamp_to_ns)
 from levstereo_ros.hints import HintError, HintProjector, HintsConfig
 from levstereo_ros.params import as_dict, declare_and_read
+from levstereo_ros.request_queue import Request, RequestQueue
 from levstereo_ros.runtime import Counters, Throttle, run
 from levstereo_ros.streams import PacketStream
+from levstereo_ros.timers import ThreadTimer, missed_ticks
 
 BACKBONE_NAMES = ("classical", "secff")
 _BACKBONE_CONFIGS = {"classical": "ClassicalConfig", "secff": "SECFFConfig"}
@@ -214,6 +219,8 @@ class FusionNode(Node):
         self.backbone_config = declare_and_read(self, self.cfg.backbone, backbone_config_type(self.cfg.backbone))
         self.hints_config = declare_and_read(self, "hints", HintsConfig)
         self.counters = Counters()
+        for key in ("timer_ticks_missed", "diagnostics_ticks_missed", "duplicate_packets"):
+            self.counters.add(key, 0)  # reported from the start, 0 until it happens
         self._reasons: dict[str, str] = {}  # newest text of each problem: /diagnostics reports it with the count
         self.throttle = Throttle(self.cfg.warn_period_s)
         self.log = self.get_logger()
@@ -234,9 +241,11 @@ class FusionNode(Node):
         self._pipeline: FusionPipeline | None = None
         self._scans = ScanBuffer(self.cfg.scan_buffer)
         self._last_scan_t: int | None = None
-        self._requests: deque = deque()
+        self._requests = RequestQueue(self.cfg.request_queue, wait_for_events_s=self.cfg.wait_for_events_ms / 1e3,
+                                      scan_wait_s=self.cfg.scan_wait_ms / 1e3)
+        # guards the requests; notified on every new request and whenever data arrive (a waiting request may be
+        # servable now)
         self._cv = threading.Condition()
-        self._ingested = threading.Condition()
         self._inbox = {side: deque(maxlen=max(1, self.cfg.inbox_capacity)) for side in ("left", "right")}
         self._inbox_cv = threading.Condition()
         self._lossless = self.cfg.stream_reliability == "reliable"
@@ -278,10 +287,23 @@ class FusionNode(Node):
         self._pub_image = self.create_publisher(Image, "disparity/image", qos.result_qos(10))
         self._pub_color = self.create_publisher(Image, "disparity/image_color", qos.result_qos(10))
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos.result_qos(10))
+        # Timers on the steady clock run in threads of their own: on the executor, a packet flood delays them
+        # (measured: a 10 Hz timer made 95 of 600 requests). The request timer on a simulated clock stays on the
+        # executor, which also delivers /clock. Every timer counts the ticks it missed.
+        self._thread_timers: list[ThreadTimer] = []
+        self._ros_timer = None
+        self._ros_timer_next_due: int | None = None
         if self.cfg.rate_hz > 0:
-            self.create_timer(1.0 / self.cfg.rate_hz, self._on_timer, callback_group=misc)
-        self.create_timer(self.cfg.diagnostics_period_s, self._publish_diagnostics, callback_group=misc,
-                          clock=self._wall_clock())
+            if self.get_parameter("use_sim_time").value:
+                self._ros_timer = self.create_timer(1.0 / self.cfg.rate_hz, self._on_ros_timer, callback_group=misc)
+            else:
+                self._thread_timers.append(ThreadTimer("request-timer", 1.0 / self.cfg.rate_hz, self._on_timer,
+                                                       on_missed=self._timer_missed("timer_ticks_missed", "request"),
+                                                       on_error=self._timer_error))
+        self._thread_timers.append(ThreadTimer("diagnostics-timer", self.cfg.diagnostics_period_s,
+                                               self._publish_diagnostics,
+                                               on_missed=self._timer_missed("diagnostics_ticks_missed", "diagnostics"),
+                                               on_error=self._timer_error))
         threshold = Duration(nanoseconds=-max(1, self.cfg.time_jump_threshold_ns))
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=threshold, on_clock_change=False),
@@ -290,6 +312,8 @@ class FusionNode(Node):
         self._worker.start()
         self._ingester = threading.Thread(target=self._ingest_loop, name="ingest", daemon=True)
         self._ingester.start()
+        for timer in self._thread_timers:
+            timer.start()
         self.log.info(f"fusion {as_dict(self.fusion_config)}; backbone {self.cfg.backbone}; "
                       f"hints from {self.cfg.hints_source}; timer {self.cfg.rate_hz} Hz")
 
@@ -312,10 +336,22 @@ class FusionNode(Node):
         (percentile for voxel grids), exactly as offline evaluation does; changed ones are used as given."""
         return None if self.vsh_config == VSHConfig() else self.vsh_config
 
-    def _wall_clock(self):
-        from rclpy.clock import Clock, ClockType
+    def _timer_missed(self, key: str, what: str):
+        period_ms = {"timer_ticks_missed": 1e3 / self.cfg.rate_hz if self.cfg.rate_hz > 0 else 0.0,
+                     "diagnostics_ticks_missed": self.cfg.diagnostics_period_s * 1e3}[key]
 
-        return Clock(clock_type=ClockType.STEADY_TIME)
+        def report(n: int, late_s: float) -> None:
+            self._problem(key, f"{what} timer: {n} tick(s) of {period_ms:.0f} ms missed (the callback came "
+                               f"{late_s * 1e3:.0f} ms late: the process is short of CPU or the callback is slow)", n)
+
+        return report
+
+    def _timer_error(self, exc: BaseException) -> bool:
+        """A thread timer's callback failed: stop quietly at shutdown, else count it and go on."""
+        if self._stop.is_set() or not self.context.ok():
+            return True
+        self._problem("timer_errors", f"timer callback failed: {exc!r}")
+        return False
 
     # ------------------------------------------------------------------------------------------- helpers
     def _problem(self, key: str, text: str, amount: int = 1) -> None:
@@ -338,8 +374,7 @@ class FusionNode(Node):
             self._scans.clear()
             self._last_scan_t = None
         with self._cv:
-            dropped = len(self._requests)
-            self._requests.clear()
+            dropped = len(self._requests.clear())
         self.counters.add("time_resets")
         self._reasons["time_resets"] = f"histories reset: {reason}"
         if dropped:
@@ -383,8 +418,7 @@ class FusionNode(Node):
                         self._ingest(side, raws)
                     except Exception as exc:  # a bad batch must never stop ingestion
                         self._problem("ingest_errors", f"{side}: packets dropped: {exc!r}", len(raws))
-            with self._ingested:
-                self._ingested.notify_all()
+            self._data_arrived()
 
     def _parse(self, side: str, raw: bytes):
         try:
@@ -408,7 +442,7 @@ class FusionNode(Node):
                 self._reset_all(run.reset_reason)
             for key, text, amount in run.problems:
                 self._problem(key, text, amount)
-            self.counters.add(f"packets_{side}", run.packets + run.refused)
+            self.counters.add(f"packets_{side}", run.packets + run.refused + run.duplicates)
             if run.refused:
                 self.counters.add("packets_refused", run.refused)
             if run.packets and cam.rectify_error:
@@ -509,8 +543,7 @@ class FusionNode(Node):
             self._last_scan_t = hints.t_z
             self._scans.add(hints)
         self.counters.add("scans")
-        with self._ingested:
-            self._ingested.notify_all()
+        self._data_arrived()
         if self.cfg.serve_on_scan:
             self._enqueue(hints.t_z, "scan")
 
@@ -549,19 +582,33 @@ class FusionNode(Node):
     # ------------------------------------------------------------------------------------------- requests
     def _enqueue(self, t_d: int, source: str) -> None:
         with self._cv:
-            if len(self._requests) >= max(1, self.cfg.request_queue):
-                old = self._requests.popleft()
-                self._refuse(old[0], "request queue full: inference cannot keep up with the request rate",
+            old = self._requests.push(Request(int(t_d), source, time.monotonic()))
+            if old is not None:
+                self._refuse(old.t_d, "request queue full: inference cannot keep up with the request rate",
                              "queue_full")
-            self._requests.append((int(t_d), source, time.monotonic()))
             self.counters.add(f"requests_{source}")
-            self._cv.notify()
+            self._cv.notify_all()
 
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
         if now <= 0 or not self._ready.is_set():
             return  # use_sim_time and no /clock yet, or still warming up (requests would only pile up)
         self._enqueue(now, "timer")
+
+    def _on_ros_timer(self) -> None:
+        """The request timer on the simulated clock (an rclpy timer): counts the ticks rcl skipped, from the next
+        due times it reports (a jump of the simulated clock beyond the reset threshold is no missed tick)."""
+        timer = self._ros_timer
+        if timer is not None:
+            next_due = self.get_clock().now().nanoseconds + int(timer.time_until_next_call() or 0)
+            period = int(1e9 / self.cfg.rate_hz)
+            missed = missed_ticks(self._ros_timer_next_due, next_due, period,
+                                  max_gap_ns=self.cfg.time_jump_threshold_ns)
+            self._ros_timer_next_due = next_due
+            if missed:
+                self._problem("timer_ticks_missed", f"request timer: {missed} tick(s) of {period / 1e6:.0f} ms "
+                                                    "(simulated clock) missed: the executor is behind", missed)
+        self._on_timer()
 
     def _on_request(self, msg: Header) -> None:
         self._enqueue(stamp_to_ns(msg.stamp), "topic")
@@ -574,14 +621,26 @@ class FusionNode(Node):
         self.counters.add("requests_refused")
         self._problem(f"refused_{key}", f"request t_d = {t_d / 1e9:.6f} s not served: {reason}")
 
-    def _streams_passed(self, t_d: int) -> bool:
-        with self._state:
-            marks = [c.watermark_ns for c in self._cams.values()]
-        return all(m is not None and m >= t_d for m in marks)
+    def _data_arrived(self) -> None:
+        """Wake the worker when a request waits for data (not otherwise: batches arrive at kHz rates)."""
+        if len(self._requests):
+            with self._cv:
+                self._cv.notify_all()
 
-    def _scans_passed(self, t_d: int) -> bool:
-        with self._state:
-            return self._last_scan_t is not None and self._last_scan_t >= t_d
+    def _next_request(self):
+        """The next request to act on (``request_queue.Decision``), waiting for one at most 0.1 s (None).
+
+        Reads the watermarks without ``_state``: the ingest thread takes ``_state`` and then ``_cv`` on a reset,
+        so taking ``_state`` here (under ``_cv``) could deadlock; a stale value only delays or hastens a
+        request's wait, and serving checks everything again under ``_state``."""
+        need_scan = self.fusion_config.method != "none" and self.cfg.hints_source != "none"
+        with self._cv:
+            marks = [c.watermark_ns for c in self._cams.values()]
+            decision = self._requests.next(time.monotonic(), marks, self._last_scan_t, need_scan)
+            if decision.request is None:
+                self._cv.wait(timeout=min(0.1, decision.wait_s) if len(self._requests) else 0.1)
+                return None
+            return decision
 
     def _work(self) -> None:
         # Lower this thread's scheduling priority before it starts numba's worker pool (threads inherit it):
@@ -596,11 +655,10 @@ class FusionNode(Node):
         self._ready.set()
         self.log.info("ready to serve requests")
         while not self._stop.is_set():
-            with self._cv:
-                if not self._requests:
-                    self._cv.wait(timeout=0.1)
-                    continue
-                t_d, source, wall = self._requests.popleft()
+            decision = self._next_request()
+            if decision is None:
+                continue
+            t_d, source, wall = decision.request.t_d, decision.request.source, decision.request.arrival
             try:
                 self._serve(t_d, source, wall)
             except Exception as exc:  # one bad request must never stop the service
@@ -620,18 +678,7 @@ class FusionNode(Node):
         self.log.info(f"warm-up done in {time.perf_counter() - t0:.2f} s")
 
     def _serve(self, t_d: int, source: str, wall: float) -> None:
-        deadline = wall + self.cfg.wait_for_events_ms / 1e3
-        while not self._stop.is_set() and not self._streams_passed(t_d):
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
-            with self._ingested:
-                self._ingested.wait(timeout=min(remaining, 0.02))
-        if self.cfg.scan_wait_ms > 0 and self.fusion_config.method != "none" and self.cfg.hints_source != "none":
-            deadline = wall + self.cfg.scan_wait_ms / 1e3
-            while not self._stop.is_set() and not self._scans_passed(t_d) and time.monotonic() < deadline:
-                with self._ingested:
-                    self._ingested.wait(timeout=min(max(deadline - time.monotonic(), 0.001), 0.02))
+        """Serve one request whose data are there (or whose wait is over): ``wall`` is its arrival (monotonic)."""
         with self._state:
             pipeline, calib = self._pipeline, self._calibration
             if pipeline is None:
@@ -646,7 +693,12 @@ class FusionNode(Node):
             marks = [c.watermark_ns for c in self._cams.values()]
             lead = t_d - min(m for m in marks if m is not None)
             if lead > self.cfg.max_lead_ms * 1e6:
-                self._refuse(t_d, f"t_d is {lead / 1e6:.1f} ms ahead of the newest packet", "future")
+                self._refuse(t_d, f"t_d is {lead / 1e6:.1f} ms ahead of the newest packet (more than max_lead_ms "
+                                  f"{self.cfg.max_lead_ms:g})", "future")
+                return
+            if not self._sync.is_locked:  # events stored, but no packet paired its stamp with an event yet
+                self._refuse(t_d, "no clock sync yet: no packet with events has been paired with its stamp",
+                             "no_clock_sync")
                 return
             t0 = time.perf_counter()
             # histories and the pipeline work in sensor time; t_d and t_z arrive in ROS time
@@ -754,6 +806,8 @@ class FusionNode(Node):
     # ------------------------------------------------------------------------------------------- shutdown
     def close(self) -> None:
         self._stop.set()
+        for timer in self._thread_timers:
+            timer.stop()
         with self._cv:
             self._cv.notify_all()
         with self._inbox_cv:

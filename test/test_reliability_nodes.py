@@ -244,6 +244,14 @@ class Rig:
 
         return self.peer.wait_for(check, timeout, f"{node_name}: {what}")
 
+    def report(self, node_name: str) -> tuple[int, dict]:
+        """The newest /diagnostics report of ``node_name``: (its stamp in ns, node clock; its key-values)."""
+        for _recv, arr in reversed(list(self.diags)):
+            for st in arr.status:
+                if st.name.startswith(node_name + ":"):
+                    return _stamp(arr), {v.key: v.value for v in st.values}
+        raise AssertionError(f"no diagnostics from {node_name}")
+
     def counter(self, node_name: str, key: str) -> int:
         return int(self.diag(node_name).get(key, 0))
 
@@ -533,14 +541,17 @@ def test_late_and_out_of_order_packets(rig):
     fusion.wait_for_log(r"left: seq \d+ after \d+ \(duplicate or out of order\)")
     rig.wait_reason(FUSION, "out_of_order_packets", swapped, r"left: seq \d+ after \d+ \(duplicate or out of order\)")
     # (both usually land in one ingest batch, sorted there: then no event is late for the history)
-    # a retransmission arriving 300 ms late, with its original seq and stamp
+    # a packet delayed 300 ms in transit (its seq was counted lost when its successor came), then one 900 ms late
     for late_ns, dropped in ((300_000_000, False), (900_000_000, True)):
-        d0 = rig.diag(FUSION)
         with s.lock:
-            seq, stamp, sensor = s.last["left"]
+            missing = s.seq["left"]
+            s.skip["left"] = 1  # the next tick leaves this seq out ...
+        rig.peer.wait_for(lambda: s.last["left"][0] > missing, 5, "the gap sent")
+        d0 = rig.diag(FUSION)
+        with s.lock:  # ... and it turns up late, stamped and timed as sent late_ns ago
+            _seq, stamp, sensor = s.last["left"]
             k = late_ns // PACKET_NS
-            msg = s.make_packet("left", sensor - k * PACKET_NS, stamp - k * PACKET_NS, seq - k)
-            s.pubs["left"].publish(msg)
+            s.pubs["left"].publish(s.make_packet("left", sensor - k * PACKET_NS, stamp - k * PACKET_NS, missing))
         sent = time.time_ns()
         if dropped:
             d = rig.wait_diag(FUSION, lambda d: int(d.get("late_events_dropped_left", 0)) >=
@@ -550,9 +561,40 @@ def test_late_and_out_of_order_packets(rig):
         else:
             d = rig.wait_diag(FUSION, lambda d: int(d.get("late_events_inserted_left", 0)) >=
                               int(d0.get("late_events_inserted_left", 0)) + EVENTS_PER_PACKET, 10, "late insert")
+        assert int(d["seq_gaps_filled"]) >= int(d0.get("seq_gaps_filled", 0)) + 1, d
     assert int(rig.diag(FUSION).get("time_resets", 0)) == resets0, "a late packet must not reset the histories"
     assert "seq went back" not in fusion.log
     rig.assert_serving("late packets")
+
+
+def test_duplicated_packets_are_dropped_and_counted(rig):
+    """A packet delivered twice (same seq, stamp and payload: a DDS or driver retransmission), right away and
+    150 ms later: each copy is dropped and counted in duplicate_packets; its events are not stored a second
+    time (no late insertion), nothing resets, and a reordered packet is still taken."""
+    fusion, s = rig.nodes[FUSION], rig.streamer
+    d0 = rig.wait_diag(FUSION, lambda d: True, 5, "a report before")
+    since = time.time_ns()
+    with s.lock:
+        seq, stamp, sensor = s.last["left"]
+        s.pubs["left"].publish(s.make_packet("left", sensor, stamp, seq))  # the newest packet again, at once
+    time.sleep(0.15)
+    with s.lock:  # and again 150 ms later (30 packets on: inside the 64-packet duplicate window)
+        s.pubs["left"].publish(s.make_packet("left", sensor, stamp, seq))
+    d = rig.wait_diag(FUSION, lambda d: int(d.get("duplicate_packets", 0)) >= int(d0["duplicate_packets"]) + 2, 10,
+                      "duplicates counted")
+    assert int(d["duplicate_packets"]) == int(d0["duplicate_packets"]) + 2, d
+    assert int(d["late_events_inserted_left"]) == int(d0["late_events_inserted_left"]), (d0, d)  # not merged again
+    assert int(d.get("out_of_order_packets", 0)) == int(d0.get("out_of_order_packets", 0)), (d0, d)
+    assert int(d.get("time_resets", 0)) == int(d0.get("time_resets", 0))
+    fusion.wait_for_log(r"left: packet seq \d+ received twice \(same stamp and payload\); the copy is dropped")
+    rig.wait_reason(FUSION, "duplicate_packets", since, r"left: packet seq \d+ received twice")
+    # reordering still works next to the duplicate check: a swapped pair is taken, not dropped
+    with s.lock:
+        s.hold["right"] = True
+    d = rig.wait_diag(FUSION, lambda d: int(d.get("seq_gaps_filled", 0)) > int(d0.get("seq_gaps_filled", 0)), 10,
+                      "the swapped packet taken")
+    assert int(d["duplicate_packets"]) == int(d0["duplicate_packets"]) + 2, d
+    rig.assert_serving("duplicated packets")
 
 
 def test_burst_at_10x_rate_stays_bounded(rig):
@@ -563,7 +605,7 @@ def test_burst_at_10x_rate_stays_bounded(rig):
     fusion = rig.nodes[FUSION]
     proc = psutil.Process(fusion.proc.pid)
     rss0 = proc.memory_info().rss
-    d0 = rig.diag(FUSION)
+    t0, d0 = rig.report(FUSION)
     peak = rss0
     with rig.streamer.lock:
         rig.streamer.burst = True
@@ -603,6 +645,12 @@ def test_burst_at_10x_rate_stays_bounded(rig):
     if refused:
         assert re.search(r"not served: (request queue full|t_d)", fusion.log), fusion.log[-3000:]
     assert int(d["requests_served"]) >= int(d0.get("requests_served", 0)) + 5, (d, sent)  # served all along
+    # the request timer (a thread of its own, not on the flooded executor): every tick due in the burst made a
+    # request or was counted as missed
+    t1, d1 = rig.report(FUSION)
+    due = (t1 - t0) / 1e9 * TIMER_HZ
+    ticks = sum(int(d1[k]) - int(d0[k]) for k in ("requests_timer", "timer_ticks_missed"))
+    assert abs(ticks - due) <= 2, (ticks, due, d0, d1)
     rig.assert_serving("the burst")
 
 
@@ -725,3 +773,33 @@ def test_packet_stream_drops_out_of_order_evt3_packets():
     t = np.concatenate([r.events.t for r in runs])
     # packets 0, 2, 3 decoded with their true times (no spurious wrap from packet 1)
     assert t.tolist() == [1000 * ms, 1001 * ms, 1010 * ms, 1011 * ms, 1015 * ms, 1016 * ms]
+
+
+def test_packet_stream_drops_exact_duplicates_and_keeps_reordered_packets():
+    from levstereo_core.codecs import make_encoder
+    from levstereo_core.events import Events
+    from levstereo_ros.streams import DUPLICATE_WINDOW, PacketStream
+
+    enc = make_encoder("mono", W, H)
+    stream = PacketStream("left")
+    ms = 1_000_000
+    packets = [_fields(k, 1000 * ms + k * ms, enc=enc) for k in range(8)]
+    # seq 3 again but with other events: not a duplicate (a late packet of its own), still taken
+    other3 = _fields(3, 1003 * ms, enc=enc, events=Events(x=[9], y=[9], t=[1003 * ms + 500], p=[1]))
+    order = [packets[0], packets[1], packets[1], packets[2], packets[4], packets[3], packets[2], other3,
+             packets[5], packets[7], packets[6], packets[5]]
+    runs = stream.accept_batch(order)
+    assert _problems(runs) == {"duplicate_packets": 3, "seq_gaps": 2, "seq_gaps_filled": 2,
+                               "out_of_order_packets": 3}
+    assert sum(r.duplicates for r in runs) == 3 == stream.duplicates
+    assert sum(r.packets for r in runs) == 9 and not any(r.reset for r in runs)
+    t = sorted(e for r in runs for e in r.events.t.tolist())
+    assert t == sorted([1000 * ms + k * ms + dt for k in range(8) for dt in (10, 20)] + [1003 * ms + 500])
+    # a copy older than the window is no longer recognised: an out-of-order packet (its events merged late)
+    stream.accept_batch([_fields(k, 1000 * ms + k * ms, enc=enc) for k in range(8, 8 + DUPLICATE_WINDOW + 1)])
+    runs = stream.accept_batch([packets[7]])
+    assert _problems(runs) == {"out_of_order_packets": 1} and runs[0].packets == 1
+    # a reset forgets the window: the same packet after a restart is taken as new
+    stream.reset()
+    runs = stream.accept_batch([packets[7], packets[7]])
+    assert _problems(runs) == {"duplicate_packets": 1} and sum(r.packets for r in runs) == 1

@@ -266,6 +266,29 @@ def test_stale_scan_falls_back_to_no_fusion(rig):
     rig.wait_counter("fusion_bth", "fallbacks", 1)
 
 
+def test_a_request_waiting_for_data_does_not_hold_up_the_others(rig):
+    """A request 500 ms beyond the newest data waits (wait_for_events_ms, 250 ms) for the streams; one sent right
+    after it, for a time already covered, is served first. A request a minute ahead waits too, and is then
+    refused; the one behind it is served first."""
+    def index(t_ros):
+        return next((i for i, m in enumerate(list(rig.out["bth"])) if _stamp(m) == t_ros), None)
+
+    waiting, ready = T0_ROS + SCENE_NS + 500_000_000, T0_ROS + 300_000_000
+    rig.request(waiting)
+    rig.request(ready)
+    rig.result("bth", ready)
+    rig.result("bth", waiting)  # served once its wait was over, with the events that had arrived
+    assert index(ready) < index(waiting)
+    far = T0_ROS + 60_000_000_000
+    n_served = len(rig.out["bth"])
+    rig.request(far)
+    rig.request(ready + 5_000_000)
+    rig.result("bth", ready + 5_000_000)
+    rig.nodes["bth"].wait_for_log(rf"request t_d = {far / 1e9:.6f} s not served: t_d is \d+\.\d ms ahead of the "
+                                  r"newest packet")
+    assert len(rig.out["bth"]) == n_served + 1
+
+
 def test_malformed_input_is_refused_with_a_reason_and_the_node_keeps_serving(rig):
     from levstereo_ros.conversions import make_point_cloud
 
@@ -353,3 +376,22 @@ def test_timer_on_the_simulated_clock_and_requests_at_each_scan(rig):
                 "inference_ms_p50", "late_events_dropped_left", "late_events_inserted_left"):
         assert key in d, key
 
+
+
+def test_ticks_the_timer_missed_are_counted_and_logged(rig):
+    """The simulated clock jumps 500 ms ahead at once (a replay skipping ahead, a stalled clock source): rcl fires
+    the 20 Hz timer once for the 10 ticks that came due; the 9 it skipped are counted in timer_ticks_missed,
+    logged, and reported on /diagnostics."""
+    from rosgraph_msgs.msg import Clock
+
+    from levstereo_ros.conversions import ns_to_stamp
+
+    before = rig.wait_counter("fusion_timer", "timer_ticks_missed", 0)
+    last = T0_ROS + (SCENE_NS // PACKET_NS - 1) * PACKET_NS  # the last /clock of the scene
+    rig.pubs["clock"].publish(Clock(clock=ns_to_stamp(last + 500_000_000)))
+    rig.nodes["timer"].wait_for_log(r"request timer: 9 tick\(s\) of 50 ms \(simulated clock\) missed")
+    d = rig.wait_counter("fusion_timer", "timer_ticks_missed", int(before["timer_ticks_missed"]) + 9)
+    assert int(d["timer_ticks_missed"]) == int(before["timer_ticks_missed"]) + 9, d
+    for name in ("fusion_bth", "fusion_none"):  # no request timer; the diagnostics timer's count is reported too
+        d = rig.diag(name)
+        assert d["timer_ticks_missed"] == "0" and int(d["diagnostics_ticks_missed"]) >= 0, d
