@@ -69,7 +69,9 @@ def reference_ergo12(ev, height, width, normalize=True):
     x = ev.x.astype(np.int32)
     y = ev.y.astype(np.int32)
     p = (2 * ev.p.astype(np.int8) - 1).astype(np.int32)
-    t = (ev.t - ev.t[0]) // 1000
+    # official relative µs; for timestamps off the µs grid the documented convention (t − T0) / 1000 in float64
+    # (equal to the official integer µs on the grid)
+    t = (ev.t - ev.t[0]) / 1000.0
     interval = t.max() - t.min()
     # numpy 1.21: float32 array / int64 scalar stays float32
     t_s = t.astype(np.float32) / np.float32(interval) if interval else np.zeros(len(t), np.float32)
@@ -179,3 +181,45 @@ def test_only_on_events(rng):
     ev = random_window(rng, 300, 3, 3, 5000)
     ev = Events(x=ev.x, y=ev.y, t=ev.t, p=np.ones(300, np.int8))
     assert np.array_equal(reps.build("ergo12", ev, 3, 3), reference_ergo12(ev, 3, 3))
+
+
+def edge_windows(rng):
+    """(label, events, height, width): the cases the fast paths treat specially."""
+    yield "single", events_from([(2, 1, 7, 1)]), 2, 3
+    yield "two", events_from([(0, 0, 0, 0), (1, 0, 3, 1)]), 1, 2
+    t = np.full(40, 5_000_000_123, np.int64)  # zero duration (official 0/0): t_s = 0
+    yield "zero-duration", Events(x=rng.integers(0, 4, 40), y=rng.integers(0, 3, 40), t=t,
+                                  p=rng.integers(0, 2, 40)), 3, 4
+    ev = random_window(rng, 3000, 5, 6, 40_000)  # off the µs grid
+    yield "nanoseconds", Events(x=ev.x, y=ev.y, t=np.sort(ev.t + rng.integers(0, 1000, 3000)), p=ev.p), 5, 6
+    ev = random_window(rng, 2000, 4, 4, 30_000)
+    yield "only OFF", Events(x=ev.x, y=ev.y, t=ev.t, p=np.zeros(2000, np.int8)), 4, 4
+    yield "every pixel hit", random_window(rng, 4000, 3, 3, 10_000), 3, 3  # the ranges need plane scans
+    yield "sparse", random_window(rng, 900, 30, 40, 25_000), 30, 40  # most pixels empty
+    yield "burst then gap", events_from([(i % 5, i % 2, i, i % 2) for i in range(30)] + [(4, 1, 900_000, 0)]), 2, 5
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_edge_windows_match_reference(rng, normalize):
+    for label, ev, h, w in edge_windows(rng):
+        got = reps.build("ergo12", ev, h, w, normalize=normalize)
+        assert np.array_equal(got, reference_ergo12(ev, h, w, normalize)), label
+
+
+def test_moving_edges_match_reference(rng):
+    # the benchmark's kind of window, small: clustered events, many repeats per pixel, both polarities
+    from levstereo_core.bench.representations import synthetic_window
+
+    ev = synthetic_window(20_000, 24, 32, rng, duration_ns=5_000_000)
+    for normalize in (True, False):
+        assert np.array_equal(reps.build("ergo12", ev, 24, 32, normalize=normalize),
+                              reference_ergo12(ev, 24, 32, normalize))
+
+
+def test_repeated_calls_leave_no_state(rng):
+    # the per-thread scratch is reset sparsely: a second, different window must not see the first one
+    first = random_window(rng, 5000, 6, 7, 20_000)
+    second = random_window(rng, 50, 6, 7, 300)
+    reps.build("ergo12", first, 6, 7)
+    assert np.array_equal(reps.build("ergo12", second, 6, 7), reference_ergo12(second, 6, 7))
+    assert np.array_equal(reps.build("ergo12", first, 6, 7), reference_ergo12(first, 6, 7))

@@ -158,3 +158,52 @@ def test_mixed_microsecond_and_nanosecond_times(rng):
     for normalize in (True, False):
         got = reps.build("timesurface", ev, 4, 5, normalize=normalize)
         assert np.array_equal(got, reference_time_surface(ev, 4, 5, normalize=normalize))
+
+
+def edge_windows(rng):
+    """(label, events, height, width): the cases the fast paths treat specially."""
+    yield "single", events_from([(2, 1, 7, 1)]), 2, 3
+    t = np.full(40, 5_000_000_123, np.int64)  # zero duration: every instant falls on event 0
+    yield "zero-duration", Events(x=rng.integers(0, 4, 40), y=rng.integers(0, 3, 40), t=t,
+                                  p=rng.integers(0, 2, 40)), 3, 4
+    ev = random_window(rng, 3000, 5, 6, 40_000)  # off the µs grid: no age table
+    yield "nanoseconds", Events(x=ev.x, y=ev.y, t=np.sort(ev.t + rng.integers(0, 1000, 3000)), p=ev.p), 5, 6
+    ev = random_window(rng, 2000, 4, 4, 30_000)
+    yield "only OFF", Events(x=ev.x, y=ev.y, t=ev.t, p=np.zeros(2000, np.int8)), 4, 4
+    yield "every pixel hit", random_window(rng, 4000, 3, 3, 10_000), 3, 3
+    yield "sparse", random_window(rng, 900, 30, 40, 25_000), 30, 40
+    yield "long", random_window(rng, 300, 4, 5, 2_000_000_000), 4, 5  # 2000 s: ages beyond the table cap
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_edge_windows_match_reference(rng, normalize):
+    for label, ev, h, w in edge_windows(rng):
+        got = reps.build("timesurface", ev, h, w, normalize=normalize)
+        assert np.array_equal(got, reference_time_surface(ev, h, w, normalize=normalize)), label
+
+
+def test_moving_edges_match_reference(rng):
+    # the benchmark's kind of window, small: clustered events, many repeats per pixel, both polarities
+    from levstereo_core.bench.representations import synthetic_window
+
+    ev = synthetic_window(20_000, 24, 32, rng, duration_ns=5_000_000)
+    assert np.array_equal(reps.build("timesurface", ev, 24, 32), reference_time_surface(ev, 24, 32))
+
+
+def test_repeated_calls_leave_no_state(rng):
+    first = random_window(rng, 5000, 6, 7, 20_000)
+    second = random_window(rng, 50, 6, 7, 300)
+    reps.build("timesurface", first, 6, 7)
+    assert np.array_equal(reps.build("timesurface", second, 6, 7), reference_time_surface(second, 6, 7))
+
+
+def test_us_alignment_check(rng):
+    # the multiply-by-inverse divisibility test against the plain modulo, near multiples of 1000 and at random
+    base = rng.integers(0, 2**50, 2000) * 1000
+    for delta in (-1000, -1, 0, 1, 7, 125, 500, 999, 1000):
+        for start in base[:200]:
+            t = np.array([0, start + delta], np.int64) if start + delta >= 0 else np.array([0, 0], np.int64)
+            assert timesurface.is_us_aligned(t, 0) == (int(t[1]) % 1000 == 0)
+    t = np.sort(rng.integers(0, 2**62, 5000))
+    assert timesurface.is_us_aligned(t, t[0]) == bool(np.all((t - t[0]) % 1000 == 0))
+    assert timesurface.is_us_aligned(base, 0)

@@ -64,13 +64,21 @@ def _count_violations(x, y, p, t, height, width):
     return n_out, n_bad_p, n_back
 
 
+INVERSE_125 = np.uint64(pow(125, -1, 2**64))
+"""125⁻¹ modulo 2⁶⁴: ``u · INVERSE_125`` is ``u / 125`` for every multiple ``u`` of 125 (an exact division)."""
+_MULTIPLES_OF_125_BELOW = np.uint64((2**64 - 1) // 125)
+
+
 @kernel
 def is_us_aligned(t, t0):
     """True when every ``t - t0`` is a whole number of microseconds."""
-    acc = np.uint64(0)
+    # 1000 = 8 · 125; u is a multiple of 125 exactly when u · 125⁻¹ (mod 2⁶⁴) ≤ (2⁶⁴ − 1) / 125: a multiply
+    # and a compare, which vectorise (a % does not).
+    misses = 0
     for i in range(t.shape[0]):
-        acc |= np.uint64(t[i] - t0) % np.uint64(1000)
-    return acc == 0
+        u = np.uint64(t[i] - t0)
+        misses += ((u & np.uint64(7)) != np.uint64(0)) | (u * INVERSE_125 > _MULTIPLES_OF_125_BELOW)
+    return misses == 0
 
 
 def check_window(events: Events, height: int, width: int) -> Window:

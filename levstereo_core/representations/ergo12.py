@@ -19,18 +19,19 @@ everything else, torch_scatter sums in event order): ``t_s`` is computed in floa
 (the kernel converts explicitly), the sums run in float64 in event order per pixel and polarity, squares are
 ``t_s · t_s``. Zero duration (official 0/0 = NaN): ``t_s = 0``.
 
-Algorithm: one forward pass over the events fills a 64-byte record per hit pixel with exactly what the
-twelve triplets need (last OFF / ON index and counts over w0, last OFF index and occupancy of w1, OFF
-occupancy and ordered ON sums of w2, ordered OFF sums of w3, counts of w6). The suffix windows w4 and w5 need
-only "last event" facts, and the last event of a suffix is the pixel's last event when its index lies in
-the suffix. torch_scatter's ``max`` of times is the last event's time because times never decrease. A sweep
-over the hit pixels in raster order then computes the values: the nine channels whose values are float32
-numbers (flags, counts, times) are written raw and scaled in place once their range is known; ch0, ch1 and
-ch6 (float64 means and variances) are computed again and written scaled by a second sweep.
+Algorithm: the work is five independent *shares* (w0: ch0, ch9; w2: ch2, ch6; w3: ch1; w1 + w4: ch8, ch10,
+ch11; w5 + w6: ch3, ch4, ch5, ch7), run on two threads when the second core is free
+(:func:`~levstereo_core.representations._concurrent.run_concurrently`). Each share makes one pass over its
+events into per-pixel planes — "last write wins" stores (torch_scatter's ``max`` of times is the last
+event's time because times never decrease), occupancy flags, integer counts and float64 sums in event order
+— and then scales its own channels: the float32 channels in place, with their maximum known from the pass
+(and their minimum 0 whenever fewer events than pixels could set a value, else from a scan); ch0, ch1 and
+ch6 (float64 means and variances) from a raster-order list of their pixels, whose scratch is reset there.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -45,6 +46,7 @@ from levstereo_core.representations._common import (
     scratch,
     zeroed_scratch,
 )
+from levstereo_core.representations._concurrent import run_concurrently
 
 CHANNELS = 12
 
@@ -81,217 +83,286 @@ def window_bounds(n: int) -> list[tuple[int, int]]:
 
 
 @kernel
-def _normalised_times(t, ts):
-    """float32 ``t_s`` per event into ``ts``: float32(t_us) / float32(T1_us − T0_us) (official float32)."""
+def _normalised_times(t, start, stop, ts):
+    """float32 ``t_s`` of events ``start..stop-1`` into ``ts``: float32(t_us) / float32(T1_us − T0_us)
+    (the official float32; 0 for a zero-duration window)."""
     n = t.shape[0]
     t0 = t[0]
     duration = np.float32(relative_us(t[n - 1], t0))
     if duration == 0:
-        ts[:] = 0.0
+        ts[start:stop] = 0.0
         return
-    for i in range(n):
+    for i in range(start, stop):
         ts[i] = np.float32(relative_us(t[i], t0)) / duration
 
 
-# Per-pixel record: one 64-byte row of 8 float64 (= 16 int32 through an int32 view), so that every update of
-# an event touches one cache line. int32 columns (indices are −1 when there is no such event):
-_LAST_OFF, _LAST_ON = 0, 1  # w0: index of the last OFF / ON event
-_N_OFF, _N_ON = 2, 3  # w0: OFF / ON counts
-_W1_LAST_OFF = 4  # w1: index of the last OFF event
-_FLAGS = 5  # bit 0: an event in w1; bit 1: an OFF event in w2
-_W2_N_ON, _W3_N_OFF = 6, 7  # w2 ON count, w3 OFF count
-_W6_N_OFF, _W6_N_ON = 8, 9  # w6 OFF / ON counts
-# float64 columns (int32 columns 10..15): sums in event order
-_W2_SUM_ON, _W3_SUM_OFF, _W3_SQ_OFF = 5, 6, 7
-RECORD_FLOATS = 8
+@kernel
+def _pixel(x, y, i, width):
+    return np.int64(y[i]) * width + np.int64(x[i])
 
-_EXACT_IN_FLOAT32 = (2, 3, 4, 5, 7, 8, 9, 10, 11)
-"""Channels whose raw values are float32 numbers (flags, counts below 2^24, float32 times): written raw
-while sweeping, then scaled in place over the whole plane."""
+
+# --- Event passes. Each writes "last write wins" values or event-order sums per pixel; loads and stores do
+# not depend on earlier loads (no per-event list appends), so the cache misses of consecutive events overlap.
+# A store of an event that the channel does not select goes to the share's spare entry after the planes
+# (a store instead of a branch on the unpredictable polarity).
+
+_ON_COUNT_UNIT = np.int64(1) << np.int64(32)
+"""Packed w0 counts: OFF count in the low 32 bits, ON count in the high 32 bits of one int64 per pixel."""
 
 
 @kernel
-def _accumulate(x, y, p, ts, width, record, seen, pixel):
-    """Forward pass: per-pixel record of every hit pixel; returns the hit pixels in raster order.
+def _pass_w0(x, y, p, ts, width, counts, out, spare):
+    """w0: packed OFF / ON counts (ch0) and the last ON time (ch9); torch_scatter's ``max`` of times is the
+    last event's time because times never decrease."""
+    npix = counts.shape[0]
+    for i in range(x.shape[0]):
+        k = _pixel(x, y, i, width)
+        on = p[i] == 1
+        counts[k] += _ON_COUNT_UNIT if on else np.int64(1)
+        out[9 * npix + k if on else spare] = ts[i]
 
-    ``record`` (H·W, 8) float64 is uninitialised on entry (a row is cleared when its pixel is first hit);
-    ``seen`` uint8 per pixel is all zeros on entry and on return; ``pixel`` receives the hit pixels.
-    """
+
+@kernel
+def _pass_w2(x, y, p, ts, width, start, stop, w2_sums, out, spare):
+    """w2: OFF occupancy (ch2); ON time sum and ON count (``w2_sums`` columns, float64) for the mean (ch6).
+    Returns the number of ON events. (Multiplying a time by 1 or 0 and adding 0.0 keep the sums exact.)"""
+    npix = w2_sums.shape[0]
+    n_on = 0
+    for i in range(start, stop):
+        k = _pixel(x, y, i, width)
+        q = np.int64(p[i])
+        out[2 * npix + k if q == 0 else spare] = 1.0
+        w2_sums[k, 0] += np.float64(ts[i]) * np.float64(q)
+        w2_sums[k, 1] += np.float64(q)
+        n_on += q
+    return n_on
+
+
+@kernel
+def _pass_w1_w4(x, y, p, ts, width, stop, out, spare):
+    """w1: occupancy (ch11) and the last OFF time (ch8); w4: the last time (ch10)."""
     n = x.shape[0]
-    npix = seen.shape[0]
-    third = n // 3
-    half = n // 2
-    st6 = half + half // 2 + (half // 2) // 2  # start of w6 (halving rule)
-    rec = record.view(np.int32)
-    # One loop per region of the window (no region tests per event); the polarity-dependent updates are
-    # branch-free: multiplying a time by 1 or 0 and adding 0.0 leave the ordered sums exact.
-    for i in range(third):  # w1
-        k, q = _hit(x, y, p, i, width, record, rec, seen)
-        off = 1 - q
-        rec[k, _FLAGS] |= 1
-        rec[k, _W1_LAST_OFF] = i if off else rec[k, _W1_LAST_OFF]
-        _count_w6(rec, k, q, i, st6)
-    for i in range(third, 2 * third):  # w2
-        k, q = _hit(x, y, p, i, width, record, rec, seen)
-        rec[k, _FLAGS] |= 2 * (1 - q)
-        rec[k, _W2_N_ON] += q
-        record[k, _W2_SUM_ON] += np.float64(ts[i]) * np.float64(q)
-        _count_w6(rec, k, q, i, st6)
-    for i in range(2 * third, 3 * third):  # w3
-        k, q = _hit(x, y, p, i, width, record, rec, seen)
-        off = np.float64(1 - q)
+    npix = (out.shape[0] - SPARE_ENTRIES) // CHANNELS
+    for i in range(stop):
+        k = _pixel(x, y, i, width)
+        out[11 * npix + k] = 1.0
+        out[8 * npix + k if p[i] == 0 else spare] = ts[i]
+    for i in range(n // 2, n):
+        out[10 * npix + _pixel(x, y, i, width)] = ts[i]
+
+
+@kernel
+def _pass_w3(x, y, p, ts, width, start, stop, w3_sums):
+    """w3: OFF time sum, sum of squares and OFF count (``w3_sums`` columns, float64) for the variance (ch1)."""
+    for i in range(start, stop):
+        k = _pixel(x, y, i, width)
+        off = np.float64(1 - np.int64(p[i]))
         v = np.float64(ts[i])
-        rec[k, _W3_N_OFF] += 1 - q
-        record[k, _W3_SUM_OFF] += v * off
-        record[k, _W3_SQ_OFF] += (v * v) * off
-        _count_w6(rec, k, q, i, st6)
-    for i in range(3 * third, n):  # the last n − 3m events belong to no third
-        k, q = _hit(x, y, p, i, width, record, rec, seen)
-        _count_w6(rec, k, q, i, st6)
-    # Hit pixels in raster order, so the sweeps below stream through the records and the planes.
+        w3_sums[k, 0] += v * off
+        w3_sums[k, 1] += (v * v) * off
+        w3_sums[k, 2] += off
+
+
+@kernel
+def _pass_w5_w6(x, y, p, width, st5, st6, out):
+    """w5: ON (ch4) / OFF (ch7) occupancy; w6: net polarity (ch3) and count (ch5), float32 sums of ±1 and 1
+    (exact). Returns the number of ON events in w5 and the largest w6 count."""
+    n = x.shape[0]
+    npix = (out.shape[0] - SPARE_ENTRIES) // CHANNELS
+    n_on = 0
+    for i in range(st5, n):
+        q = np.int64(p[i])
+        out[(7 - 3 * q) * npix + _pixel(x, y, i, width)] = 1.0  # the plane chosen by the polarity
+        n_on += q
+    top = np.float32(0.0)
+    for i in range(st6, n):
+        k = _pixel(x, y, i, width)
+        out[3 * npix + k] += np.float32(2 * np.int64(p[i]) - 1)
+        count = out[5 * npix + k] + np.float32(1.0)
+        out[5 * npix + k] = count
+        top = max(top, count)  # counts only grow: the largest final count is the largest ever
+    return n_on, top
+
+
+# --- Float64 channels (ch0, ch1, ch6): values at the hit pixels (raster order), their range, scaled writes.
+
+
+@kernel
+def _hit_pixels(counts, hits):
+    """The pixels with a non-zero count into ``hits`` (≥ H·W + 1 entries) in raster order; returns how many."""
     m = 0
-    for k in range(npix):
-        if seen[k]:
-            seen[k] = 0
-            pixel[m] = k
-            m += 1
+    for k in range(counts.shape[0]):
+        hits[m] = k
+        m += counts[k] != 0
     return m
 
 
 @kernel
-def _hit(x, y, p, i, width, record, rec, seen):
-    """w0 updates of event ``i`` (last index and count of its polarity), clearing the record on first hit."""
-    k = np.int64(y[i]) * width + np.int64(x[i])
-    if seen[k] == 0:
-        seen[k] = 1
-        for c in range(RECORD_FLOATS):
-            record[k, c] = 0.0
-        rec[k, _LAST_OFF] = -1
-        rec[k, _LAST_ON] = -1
-        rec[k, _W1_LAST_OFF] = -1
-    q = np.int64(p[i])  # 0 OFF, 1 ON
-    rec[k, _LAST_OFF + q] = i
-    rec[k, _N_OFF + q] += 1
-    return k, q
+def _hit_records(records, column, hits):
+    """:func:`_hit_pixels` for the count in ``records[:, column]``."""
+    m = 0
+    for k in range(records.shape[0]):
+        hits[m] = k
+        m += records[k, column] != 0
+    return m
 
 
 @kernel
-def _count_w6(rec, k, q, i, st6):
-    if i >= st6:
-        rec[k, _W6_N_OFF + q] += 1
+def _empty_range(m, npix):
+    """Start of a channel's (min, max): pixels without a selected event hold 0, if there are any."""
+    return (0.0, 0.0) if m < npix else (np.inf, -np.inf)
 
 
 @kernel
-def _float64_values(rec, record, k):
-    """(ch0, ch1, ch6) at hit pixel ``k``: the channels whose values need float64 (official formulas)."""
-    # ch0, w0 polarity variance: mean(p²) − mean(p)², with mean(p²) = c / c
-    c = np.float64(rec[k, _N_ON] + rec[k, _N_OFF])
-    mean = np.float64(rec[k, _N_ON] - rec[k, _N_OFF]) / c
-    v0 = c / c - mean * mean
-    # ch1, w3 timestamp_neg variance
-    c = np.float64(rec[k, _W3_N_OFF])
-    v1 = 0.0
-    if c > 0:
-        mean = record[k, _W3_SUM_OFF] / c
-        v1 = record[k, _W3_SQ_OFF] / c - mean * mean
-    # ch6, w2 timestamp_pos mean
-    c = np.float64(rec[k, _W2_N_ON])
-    v6 = record[k, _W2_SUM_ON] / c if c > 0 else 0.0
-    return v0, v1, v6
+def _finish_polarity_variance(counts, hits, normalize, plane):
+    """ch0, w0 polarity variance ``mean(p²) − mean(p)²`` with ``mean(p²) = c / c = 1`` exactly; the values
+    replace the packed counts in place (as float64) and are reset to 0 by the write. Returns the number
+    of pixels with an ON event."""
+    npix = counts.shape[0]
+    m = _hit_pixels(counts, hits)
+    values = counts.view(np.float64)
+    low, top = _empty_range(m, npix)
+    on_pixels = 0
+    for r in range(m):
+        k = hits[r]
+        c = counts[k]
+        n_on = c >> np.int64(32)
+        n_off = c & (_ON_COUNT_UNIT - np.int64(1))
+        on_pixels += n_on > 0
+        mean = np.float64(n_on - n_off) / np.float64(n_on + n_off)
+        v = 1.0 - mean * mean
+        values[k] = v
+        low = min(low, v)
+        top = max(top, v)
+    _write_sparse(plane, hits, m, values, low, top, normalize)
+    return on_pixels
 
 
 @kernel
-def _write_channels(record, pixel, m, ts, n, normalize, out):
-    """Values, official per-channel scaling and the writes into ``out`` (12, H·W) float32, zeros on entry.
+def _finish_time_mean(w2_sums, hits, normalize, plane):
+    """ch6, w2 ON time mean; the values replace the sums (reset to 0 with the counts by the write)."""
+    m = _hit_records(w2_sums, 1, hits)
+    low, top = _empty_range(m, w2_sums.shape[0])
+    for r in range(m):
+        k = hits[r]
+        v = w2_sums[k, 0] / w2_sums[k, 1]
+        w2_sums[k, 0] = v
+        w2_sums[k, 1] = 0.0
+        low = min(low, v)
+        top = max(top, v)
+    _write_sparse(plane, hits, m, w2_sums[:, 0], low, top, normalize)
 
-    Nine channels have float32 values (flags, counts, float32 times): the first sweep writes them raw and a
-    vectorised pass scales each plane in place. ch0, ch1 and ch6 need float64 values, recomputed by a second
-    sweep once their range is known.
-    """
-    npix = out.shape[1]
+
+@kernel
+def _finish_time_variance(w3_sums, hits, normalize, plane):
+    """ch1, w3 OFF time variance (mean of squares minus squared mean); like :func:`_finish_time_mean`."""
+    m = _hit_records(w3_sums, 2, hits)
+    low, top = _empty_range(m, w3_sums.shape[0])
+    for r in range(m):
+        k = hits[r]
+        c = w3_sums[k, 2]
+        mean = w3_sums[k, 0] / c
+        v = w3_sums[k, 1] / c - mean * mean
+        w3_sums[k, 0] = v
+        w3_sums[k, 1] = 0.0
+        w3_sums[k, 2] = 0.0
+        low = min(low, v)
+        top = max(top, v)
+    _write_sparse(plane, hits, m, w3_sums[:, 0], low, top, normalize)
+
+
+@kernel
+def _write_sparse(plane, hits, m, values, low, top, normalize):
+    """``plane`` = the scaled float64 ``values`` at the ``m`` pixels ``hits``, the scaled 0 elsewhere; resets
+    ``values`` at those pixels to 0. ``low`` / ``top``: the plane's range (including the zeros)."""
+    span = top - low
+    plane[:] = _scaled(0.0, low, span) if normalize else np.float32(0.0)
+    for r in range(m):
+        k = hits[r]
+        plane[k] = _scaled(values[k], low, span) if normalize else np.float32(values[k])
+        values[k] = 0.0
+
+
+# --- Five independent shares (run by :func:`run_concurrently`, largest first), each owning its channels
+# from the zero fill (``out`` is not initialised) through accumulation to scaling, so no range needs merging.
+
+
+@kernel
+def _share_w0(x, y, p, ts, width, normalize, counts, hits, out, spare):
+    """ch0, ch9. Scratch: ``counts`` (H·W,) int64, zeros on entry and on return; ``hits`` (H·W + 1,) int32."""
+    npix = counts.shape[0]
+    planes = out[:CHANNELS * npix].reshape(CHANNELS, npix)
+    planes[9] = 0.0
+    _pass_w0(x, y, p, ts, width, counts, out, spare)
+    on_pixels = _finish_polarity_variance(counts, hits, normalize, planes[0])
+    if normalize:
+        _normalize_nonnegative(planes[9], _last_time_of(p, ts, 0, x.shape[0], 1), on_pixels < npix)
+
+
+@kernel
+def _share_w2(x, y, p, ts, width, normalize, w2_sums, hits, out, spare):
+    """ch2, ch6. Scratch: ``w2_sums`` (H·W, 2) float64, zeros on entry and on return; ``hits`` (H·W + 1,)."""
+    npix = w2_sums.shape[0]
+    planes = out[:CHANNELS * npix].reshape(CHANNELS, npix)
+    third = x.shape[0] // 3
+    planes[2] = 0.0
+    w2_on = _pass_w2(x, y, p, ts, width, third, 2 * third, w2_sums, out, spare)
+    _finish_time_mean(w2_sums, hits, normalize, planes[6])
+    if normalize:
+        _normalize_nonnegative(planes[2], np.float32(w2_on < third), third < npix)
+
+
+@kernel
+def _share_w3(x, y, p, ts, width, normalize, w3_sums, hits, out):
+    """ch1. Scratch: ``w3_sums`` (H·W, 3) float64, zeros on entry and on return; ``hits`` (H·W + 1,) int32."""
+    npix = w3_sums.shape[0]
+    third = x.shape[0] // 3
+    _pass_w3(x, y, p, ts, width, 2 * third, 3 * third, w3_sums)
+    _finish_time_variance(w3_sums, hits, normalize, out[npix:2 * npix])
+
+
+@kernel
+def _share_w1_w4(x, y, p, ts, width, normalize, out, spare):
+    """ch8, ch10, ch11."""
+    n = x.shape[0]
+    npix = (out.shape[0] - SPARE_ENTRIES) // CHANNELS
+    planes = out[:CHANNELS * npix].reshape(CHANNELS, npix)
+    third = n // 3
+    for c in (8, 10, 11):
+        planes[c] = 0.0
+    _pass_w1_w4(x, y, p, ts, width, third, out, spare)
+    if normalize:
+        _normalize_nonnegative(planes[11], np.float32(third > 0), third < npix)
+        _normalize_nonnegative(planes[8], _last_time_of(p, ts, 0, third, 0), third < npix)
+        _normalize_nonnegative(planes[10], ts[n - 1], n - n // 2 < npix)
+
+
+@kernel
+def _share_w5_w6(x, y, p, width, normalize, out):
+    """ch3, ch4, ch5, ch7."""
+    n = x.shape[0]
+    npix = (out.shape[0] - SPARE_ENTRIES) // CHANNELS
+    planes = out[:CHANNELS * npix].reshape(CHANNELS, npix)
     half = n // 2
-    st4 = half  # suffix windows w4, w5 (halving rule)
-    st5 = half + half // 2
-    rec = record.view(np.int32)
-    inf = np.inf
-    lo0, hi0, lo1, hi1, lo6, hi6, lo3, hi3 = inf, -inf, inf, -inf, inf, -inf, inf, -inf
-    hi5, hi8, hi9, hi10 = -inf, -inf, -inf, -inf
-    flags_hi = np.int32(0)  # OR of the four occupancy flags (bits: ch2, ch4, ch7, ch11)
-    for r in range(m):
-        k = pixel[r]
-        v0, v1, v6 = _float64_values(rec, record, k)
-        f2 = np.int32((rec[k, _FLAGS] >> 1) & 1)  # w2 count_neg mean
-        f4 = np.int32(rec[k, _LAST_ON] >= st5)  # w5 count_pos mean
-        f7 = np.int32(rec[k, _LAST_OFF] >= st5)  # w5 count_neg mean
-        f11 = np.int32(rec[k, _FLAGS] & 1)  # w1 count mean
-        v3 = np.float32(rec[k, _W6_N_ON] - rec[k, _W6_N_OFF])  # w6 polarity sum
-        v5 = np.float32(rec[k, _W6_N_ON] + rec[k, _W6_N_OFF])  # w6 count sum
-        e = rec[k, _W1_LAST_OFF]  # w1 timestamp_neg max: times are non-decreasing, so the last OFF event
-        v8 = ts[e] if e >= 0 else np.float32(0.0)
-        e = rec[k, _LAST_ON]  # w0 timestamp_pos max
-        v9 = ts[e] if e >= 0 else np.float32(0.0)
-        e = max(rec[k, _LAST_ON], rec[k, _LAST_OFF])  # w4 timestamp max
-        v10 = ts[e] if e >= st4 else np.float32(0.0)
-        out[2, k] = np.float32(f2)
-        out[3, k] = v3
-        out[4, k] = np.float32(f4)
-        out[5, k] = v5
-        out[7, k] = np.float32(f7)
-        out[8, k] = v8
-        out[9, k] = v9
-        out[10, k] = v10
-        out[11, k] = np.float32(f11)
-        lo0 = min(lo0, v0)
-        hi0 = max(hi0, v0)
-        lo1 = min(lo1, v1)
-        hi1 = max(hi1, v1)
-        lo6 = min(lo6, v6)
-        hi6 = max(hi6, v6)
-        lo3 = min(lo3, np.float64(v3))
-        hi3 = max(hi3, np.float64(v3))
-        hi5 = max(hi5, np.float64(v5))
-        hi8 = max(hi8, np.float64(v8))
-        hi9 = max(hi9, np.float64(v9))
-        hi10 = max(hi10, np.float64(v10))
-        flags_hi |= f2 | (f4 << 1) | (f7 << 2) | (f11 << 3)
-    low = np.full(CHANNELS, inf)  # minima of the non-negative float32 channels: see below
-    top = np.full(CHANNELS, -inf)
-    low[0], top[0], low[1], top[1], low[6], top[6], low[3], top[3] = lo0, hi0, lo1, hi1, lo6, hi6, lo3, hi3
-    top[5], top[8], top[9], top[10] = hi5, hi8, hi9, hi10
-    for bit, c in ((0, 2), (1, 4), (2, 7), (3, 11)):
-        top[c] = 1.0 if (flags_hi >> bit) & 1 else 0.0
-    # Pixels without events hold 0. The non-negative float32 channels have minimum 0 unless every pixel
-    # was hit; only then is their plane scanned.
-    if m < npix:
-        for c in range(CHANNELS):
-            low[c] = min(low[c], 0.0)
-            top[c] = max(top[c], 0.0)
-    else:
-        for c in _EXACT_IN_FLOAT32:
-            if c != 3:
-                low[c] = _plane_min(out[c])
-    if not normalize:
-        for r in range(m):
-            k = pixel[r]
-            v0, v1, v6 = _float64_values(rec, record, k)
-            out[0, k] = np.float32(v0)
-            out[1, k] = np.float32(v1)
-            out[6, k] = np.float32(v6)
-        return
-    for c in _EXACT_IN_FLOAT32:
-        _scale_plane(out[c], low[c], top[c] - low[c])
-    spans = top - low
-    zeros = np.zeros(CHANNELS)
-    for c in (0, 1, 6):
-        zeros[c] = (0.0 - low[c]) / spans[c] if spans[c] > 0 else 0.0 - low[c]
-        if zeros[c] != 0.0:
-            out[c, :] = np.float32(zeros[c])
-    for r in range(m):
-        k = pixel[r]
-        v0, v1, v6 = _float64_values(rec, record, k)
-        out[0, k] = _scaled(v0, low[0], spans[0])
-        out[1, k] = _scaled(v1, low[1], spans[1])
-        out[6, k] = _scaled(v6, low[6], spans[6])
+    st5 = half + half // 2  # halving rule
+    st6 = st5 + (half // 2) // 2
+    for c in (3, 4, 5, 7):
+        planes[c] = 0.0
+    w5_on, top5 = _pass_w5_w6(x, y, p, width, st5, st6, out)
+    if normalize:
+        _normalize_nonnegative(planes[4], np.float32(w5_on > 0), n - st5 < npix)
+        _normalize_nonnegative(planes[7], np.float32(w5_on < n - st5), n - st5 < npix)
+        _normalize_nonnegative(planes[5], top5, n - st6 < npix)
+        _normalize_plane(planes[3])  # net polarity: any sign
+
+
+SPARE_GAP = 16
+SPARE_ENTRIES = 3 * SPARE_GAP
+"""float32 entries after the planes: the spare entries of the three shares that use one lie 64 bytes apart,
+so shares running at the same time never write to a shared cache line."""
+
+
+# --- The official per-channel min–max scaling.
 
 
 @kernel
@@ -301,8 +372,9 @@ def _scaled(v, low, span):
 
 
 @kernel
-def _scale_plane(plane, low, span):
-    """``_scaled`` over a whole float32 plane in place (a separate loop, so it vectorises)."""
+def _scale_in_range(plane, low, top):
+    """The official min–max scaling of a float32 plane in place, given its range."""
+    span = top - low
     if low == 0.0 and (span == 1.0 or span == 0.0):
         return  # (v − 0) / 1 and v − 0 leave every value unchanged (flags; times whose maximum is 1)
     if span > 0:
@@ -314,23 +386,49 @@ def _scale_plane(plane, low, span):
 
 
 @kernel
-def _plane_min(plane):
-    low = np.inf
-    for k in range(plane.shape[0]):
-        low = min(low, np.float64(plane[k]))
-    return low
+def _float_order_key(bits):
+    """An int32 whose order is the order of the float32 with these bits (an involution; no NaNs)."""
+    return bits ^ ((bits >> np.int32(31)) & np.int32(0x7FFFFFFF))
 
 
-def _aligned_record(npix: int) -> np.ndarray:
-    """Per-thread (H·W, 8) float64 scratch whose rows start on 64-byte cache-line boundaries."""
-    raw = scratch("ergo12.record", npix * RECORD_FLOATS * 8 + 64, np.uint8)
-    offset = (-raw.ctypes.data) % 64
-    return raw[offset:offset + npix * RECORD_FLOATS * 8].view(np.float64).reshape(npix, RECORD_FLOATS)
+@kernel
+def _normalize_plane(plane):
+    """Official min–max scaling of a float32 plane in place (the range includes the zeros of empty pixels)."""
+    # The range is found on integer keys of the bits, which vectorises (a float min / max loop does not).
+    keys = plane.view(np.int32)
+    low_key = np.int32(np.iinfo(np.int32).max)
+    top_key = np.int32(np.iinfo(np.int32).min)
+    for k in range(keys.shape[0]):
+        key = _float_order_key(keys[k])
+        low_key = min(low_key, key)
+        top_key = max(top_key, key)
+    bounds = np.array([_float_order_key(low_key), _float_order_key(top_key)], np.int32).view(np.float32)
+    _scale_in_range(plane, np.float64(bounds[0]), np.float64(bounds[1]))
+
+
+@kernel
+def _last_time_of(p, ts, start, stop, polarity):
+    """``t_s`` of the last event of ``polarity`` among ``start..stop-1`` (0 if none): the maximum of a
+    "timestamp max" channel, times being non-decreasing."""
+    for i in range(stop - 1, start - 1, -1):
+        if p[i] == polarity:
+            return ts[i]
+    return np.float32(0.0)
+
+
+@kernel
+def _normalize_nonnegative(plane, top, has_empty):
+    """:func:`_normalize_plane` for a plane of values ≥ 0 whose maximum ``top`` is known: with ``has_empty``
+    (fewer selected events than pixels, so some pixel holds 0) the minimum is 0 and no scan is needed."""
+    if has_empty:
+        _scale_in_range(plane, 0.0, np.float64(top))
+    else:
+        _normalize_plane(plane)
 
 
 MAX_EVENTS = 1 << 27
-"""Windows up to this size keep every per-pixel count of w6 below 2^24 (exact in float32) and every event
-index inside int32."""
+"""Windows up to this size keep every per-pixel count of w6 below 2^24 (exact in float32) and every OFF count
+inside the low 32 bits of the packed w0 counts."""
 
 
 def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ERGO12Config()) -> np.ndarray:
@@ -341,12 +439,22 @@ def to_ergo12(events: Events, height: int, width: int, config: ERGO12Config = ER
     if window.n > MAX_EVENTS:
         raise RepresentationInputError(f"ERGO-12 takes at most {MAX_EVENTS} events per window, got {window.n}")
     npix = int(height) * int(width)
-    out = np.zeros((CHANNELS, npix), np.float32)
-    record = _aligned_record(npix)
-    pixel = scratch("ergo12.pixel", min(npix, window.n), np.int64)
+    out = np.empty(CHANNELS * npix + SPARE_ENTRIES, np.float32)
+    spares = [CHANNELS * npix + j * SPARE_GAP for j in range(3)]
+    x, y, p, t = events.x, events.y, events.p, events.t
+    normalize = bool(config.normalize)
     ts = scratch("ergo12.ts", window.n, np.float32)
-    _normalised_times(events.t, ts)
-    with zeroed_scratch("ergo12.seen", npix, np.uint8) as seen:
-        m = _accumulate(events.x, events.y, events.p, ts, int(width), record, seen, pixel)
-    _write_channels(record, pixel, m, ts, window.n, bool(config.normalize), out)
-    return out.reshape(CHANNELS, height, width)
+    hits = [scratch(f"ergo12.hits{j}", npix + 1, np.int32) for j in range(3)]
+    half = window.n // 2
+    run_concurrently([partial(_normalised_times, t, 0, half, ts), partial(_normalised_times, t, half, window.n, ts)])
+    with zeroed_scratch("ergo12.counts", npix, np.int64) as counts, \
+            zeroed_scratch("ergo12.w2_sums", (npix, 2), np.float64) as w2_sums, \
+            zeroed_scratch("ergo12.w3_sums", (npix, 3), np.float64) as w3_sums:
+        run_concurrently([
+            partial(_share_w0, x, y, p, ts, int(width), normalize, counts, hits[0], out, spares[0]),
+            partial(_share_w2, x, y, p, ts, int(width), normalize, w2_sums, hits[1], out, spares[1]),
+            partial(_share_w3, x, y, p, ts, int(width), normalize, w3_sums, hits[2], out),
+            partial(_share_w1_w4, x, y, p, ts, int(width), normalize, out, spares[2]),
+            partial(_share_w5_w6, x, y, p, int(width), normalize, out),
+        ])
+    return out[:CHANNELS * npix].reshape(CHANNELS, height, width)

@@ -19,12 +19,17 @@ official code divides 0/0) is all zeros.
 
 Algorithm: the value range is known before any surface is written (the per-slice maximum is the polarity's
 newest event, the minimum the never-hit value, because exp is monotone), so each surface is written once,
-already scaled: the channel is filled with the never-hit value and only hit pixels (kept in a compact list
-with their memory) are overwritten. For microsecond data the scaled value of every whole-µs age is taken
-from a table, so ``exp`` runs once per distinct age rather than once per pixel and instant.
+already scaled. The two polarities are independent and run as two calls, on two threads when the second
+core is free (:func:`~levstereo_core.representations._concurrent.run_concurrently`). Per polarity a memory
+of one int32 key per pixel takes each slice's events (stores only: the other polarity's events go to a
+spare entry), then every pixel of the surface is written from its key. For microsecond data (checked over
+the whole window) the key is the time in whole µs since T0 and the scaled value of every age comes from a
+table, so ``exp`` runs once per distinct age rather than once per pixel and instant, and the never-hit
+value sits in the table's last entry; otherwise the key is the event index and ``exp`` runs per hit pixel.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,11 +37,20 @@ import numpy as np
 from levstereo_core.config import param
 from levstereo_core.events import Events
 from levstereo_core.jit import kernel
-from levstereo_core.representations._common import RepresentationInputError, check_window, is_us_aligned
+from levstereo_core.representations._common import (
+    INVERSE_125,
+    RepresentationInputError,
+    check_window,
+    is_us_aligned,
+    scratch,
+)
+from levstereo_core.representations._concurrent import run_concurrently
 
 CHANNELS = 12
 LUT_CAP = 1 << 20
 """Largest age table (entries per polarity); longer windows compute exp directly."""
+MAX_EVENTS = (1 << 31) - 1
+"""The memory keys are int32 (an event index when there is no age table)."""
 
 
 @dataclass(frozen=True)
@@ -160,55 +174,79 @@ def _scaled(v, low, span, normalize):
     return np.float32(v - low)
 
 
+NEVER_KEY = np.iinfo(np.int32).min
+"""Memory key of a pixel without an event of the polarity yet."""
+
+
+SPARE_GAP = 16
+"""int32 entries after each polarity's memory: the first takes the other polarity's stores, the rest keep the
+two memories (used by two threads) off a shared cache line."""
+
+
 @kernel
-def _write_surfaces(x, y, p, t, emit_at, emitted, width, tau, never_hit_us, low, span, normalize, use_table,
-                    slot, hit_pixel, hit_time, table, out):
-    """Scratch: ``slot`` int32 per (polarity, pixel), zeros on entry: 1 + position in the compact hit list
-    ``hit_pixel`` / ``hit_time`` (2, ≤ min(H·W, n)) int64 (pixel, memory in ns); ``table`` (2, ≥ ages) float32:
-    scaled value per whole-µs age. ``out`` (instants, 2, H·W) float32 is written in full."""
+def _remember(x, y, p, t, q, start, end, width, t0, keyed_by_us, memory):
+    """Events ``start..end`` (inclusive) of polarity ``q`` into ``memory`` (H·W + SPARE_GAP) int32, last
+    write wins. The key is the time in whole µs since ``t0`` (``keyed_by_us``) or the event index. Events of
+    the other polarity go to the spare entry: a store without a branch on the (unpredictable) polarity.
+    """
+    spare = memory.shape[0] - SPARE_GAP
+    for i in range(start, end + 1):
+        k = np.int64(y[i]) * width + np.int64(x[i])
+        # (t − t0) / 1000 for a whole number of µs: an exact division, i.e. a multiply by the inverse of 125
+        key = np.int64((np.uint64(t[i] - t0) >> np.uint64(3)) * INVERSE_125) if keyed_by_us else np.int64(i)
+        memory[k if p[i] == q else spare] = key
+
+
+@kernel
+def _emit_from_table(memory, now_key, table, never_value, plane):
+    """``plane[k] = table[now − M[k]]``: the table's last entry is the never-hit value for this instant, and a
+    never-hit key (``NEVER_KEY``, far below every time) is clamped onto it; a gather without branches."""
+    last = table.shape[0] - 1
+    table[last] = never_value
+    for k in range(plane.shape[0]):
+        plane[k] = table[min(now_key - np.int64(memory[k]), last)]
+
+
+@kernel
+def _emit_direct(memory, t, t0, now_us, tau, never_hit_us, low, span, normalize, never_value, plane):
+    """``plane[k]`` from the event index in ``memory[k]``, with ``exp`` per hit pixel (no table)."""
+    for k in range(plane.shape[0]):
+        e = memory[k]
+        if e == NEVER_KEY:
+            plane[k] = never_value
+        else:
+            plane[k] = _scaled(_surface_value(t[e], t0, now_us, tau, never_hit_us), low, span, normalize)
+
+
+@kernel
+def _polarity_surfaces(x, y, p, t, q, emit_at, emitted, width, tau, never_hit_us, low, span, normalize,
+                       use_table, memory, table, out):
+    """The ``instants`` surfaces of polarity ``q`` into ``out[:, q]`` (written in full; ``out`` is
+    (instants, 2, H·W) float32). ``memory`` (H·W + SPARE_GAP) int32 and ``table`` (ages + 1) float32 are this
+    polarity's scratch (contents undefined on entry)."""
     instants = emit_at.shape[0]
     npix = out.shape[2]
     t0 = t[0]
-    hits = np.zeros(2, np.int64)
-    table_len = table.shape[1]
+    memory[:] = NEVER_KEY
     if use_table:  # exp once per distinct age (microsecond data)
-        for q in range(2):
-            for age in range(table_len):
-                # = _surface_value for a hit pixel: (M_us − t_us) is exactly −age for whole-µs times
-                table[q, age] = _scaled(np.exp(np.float64(-age) / tau), low[q], span[q], normalize)
-    i = 0
+        for age in range(table.shape[0] - 1):
+            # = _surface_value for a hit pixel: (M_us − t_us) is exactly −age for whole-µs times
+            table[age] = _scaled(np.exp(np.float64(-age) / tau), low, span, normalize)
+    start = 0
     for j in range(instants):
+        plane = out[j, q]
         if j >= emitted:
-            for q in range(2):
-                out[j, q, :] = _scaled(0.0, low[q], span[q], normalize)
+            plane[:] = _scaled(0.0, low, span, normalize)
             continue
         end = emit_at[j]
-        while i <= end:
-            q = np.int64(p[i])
-            k = np.int64(y[i]) * width + np.int64(x[i])
-            s = slot[q * npix + k]
-            if s == 0:
-                s = hits[q] + 1
-                hits[q] = s
-                slot[q * npix + k] = s
-                hit_pixel[q, s - 1] = k
-            hit_time[q, s - 1] = t[i]
-            i += 1
-        now = t[end]
-        now_us = np.float64(now - t0) / 1000.0
-        # The table holds exactly the direct value when both times are whole µs after t0.
-        now_whole = use_table and (now - t0) % 1000 == 0
-        for q in range(2):
-            plane = out[j, q]
-            never = np.exp((never_hit_us - now_us) / tau)
-            plane[:] = _scaled(never, low[q], span[q], normalize)
-            for h in range(hits[q]):
-                m = hit_time[q, h]
-                if now_whole and (m - t0) % 1000 == 0:
-                    v = table[q, (now - m) // 1000]
-                else:
-                    v = _scaled(_surface_value(m, t0, now_us, tau, never_hit_us), low[q], span[q], normalize)
-                plane[hit_pixel[q, h]] = v
+        _remember(x, y, p, t, q, start, end, width, t0, use_table, memory)
+        start = end + 1
+        now_us = np.float64(t[end] - t0) / 1000.0
+        never_value = _scaled(np.exp((never_hit_us - now_us) / tau), low, span, normalize)
+        if use_table:
+            _emit_from_table(memory[:npix], (t[end] - t0) // 1000, table, never_value, plane)
+        else:
+            _emit_direct(memory[:npix], t, t0, now_us, tau, never_hit_us, low, span, normalize, never_value, plane)
 
 
 def to_time_surface(events: Events, height: int, width: int, config: TimeSurfaceConfig = TimeSurfaceConfig()) -> np.ndarray:
@@ -235,18 +273,20 @@ def to_time_surface(events: Events, height: int, width: int, config: TimeSurface
         low = np.minimum(low, 0.0)
         top = np.maximum(top, 0.0)
     span = top - low
-    last_age_us = (int(t[emit_at[emitted - 1]]) - window.t0) // 1000
-    # Age table when it is smaller than the work it saves and the data look like whole microseconds
-    # (a sample decides; every lookup still checks, so mixed data stay exact).
-    use_table = bool(last_age_us + 1 <= min(LUT_CAP, 6 * window.n) and is_us_aligned(t[:64], window.t0))
-    hit_capacity = min(npix, window.n)
-    slot = np.zeros(2 * npix, np.int32)
-    hit_pixel = np.empty((2, hit_capacity), np.int64)
-    hit_time = np.empty((2, hit_capacity), np.int64)
-    table = np.empty((2, last_age_us + 1 if use_table else 1), np.float32)
+    if window.n > MAX_EVENTS:
+        raise RepresentationInputError(f"time surface takes at most {MAX_EVENTS} events per window, got {window.n}")
+    last = int(emit_at[emitted - 1])
+    last_age_us = (int(t[last]) - window.t0) // 1000
+    # Age table when it is smaller than the work it saves and every remembered time is a whole microsecond
+    # after t0 (then every key is exact and the table holds exactly the direct value).
+    use_table = bool(last_age_us + 1 <= min(LUT_CAP, 6 * window.n) and is_us_aligned(t[:last + 1], window.t0))
+    memory = scratch("timesurface.memory", (2, npix + SPARE_GAP), np.int32)
+    table = scratch("timesurface.table", (2, last_age_us + 2 if use_table else 1), np.float32)
     out = np.empty((instants, 2, npix), np.float32)
-    _write_surfaces(
-        x, y, p, t, emit_at, emitted, int(width), tau, never_hit_us, low, span, bool(config.normalize), use_table,
-        slot, hit_pixel, hit_time, table, out,
-    )
+    # The two polarities' memories are independent: one call each, on two threads when a core is free.
+    run_concurrently([
+        functools.partial(_polarity_surfaces, x, y, p, t, q, emit_at, emitted, int(width), tau, never_hit_us,
+                          low[q], span[q], bool(config.normalize), use_table, memory[q], table[q], out)
+        for q in (0, 1)
+    ])
     return out.reshape(2 * instants, height, width)
