@@ -17,11 +17,8 @@ help:
 setup:
 	@bash scripts/setup.sh
 
-# The end-to-end bag test runs in a pytest process of its own: inside the long suite process its replay has been
-# seen to stall (it passes alone in ~16 s); the cause is not yet found.
 test: setup
-	@$(ENV) $(TEST_ENV) python -m pytest --ignore=test/test_ros_e2e.py $(PYTEST_ARGS)
-	@$(ENV) $(TEST_ENV) python -m pytest test/test_ros_e2e.py $(PYTEST_ARGS)
+	@$(ENV) $(TEST_ENV) python -m pytest $(PYTEST_ARGS)
 
 demo: setup
 	@$(ENV) bash scripts/demo.sh
