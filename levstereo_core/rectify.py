@@ -1,4 +1,7 @@
-"""Rectification on ingest: raw (distorted) event coordinates → the rectified stereo frame, through a per-pixel map.
+"""Rectification: raw (distorted) event coordinates → the rectified stereo frame, through a per-pixel map.
+
+The one implementation for the ROS nodes (rectification on ingest) and the dataset readers (DSEC's shipped maps,
+M3ED's computed ones).
 
 An :class:`EventRectifier` holds a **forward map** ``(H, W, 2)`` float32: for the raw pixel at row ``y``, column
 ``x``, ``map[y, x] = (rectified x, rectified y)`` — the layout of DSEC's ``rectify_map.h5``
@@ -6,10 +9,13 @@ An :class:`EventRectifier` holds a **forward map** ``(H, W, 2)`` float32: for th
 
 * from such a map: ``EventRectifier(forward_map)``;
 * from the ROS ``CameraInfo`` of one camera of a rectified stereo pair (``K``, ``D``, ``R``, ``P``,
-  ``distortion_model`` ``plumb_bob``/``rational_polynomial`` or ``equidistant``):
-  :meth:`EventRectifier.from_camera_info` / :meth:`EventRectifier.from_camera_info_msg`. The map is computed by
-  OpenCV (``cv2.undistortPoints`` / ``cv2.fisheye.undistortPoints`` with ``R`` and ``P``, as ROS
-  ``image_geometry`` rectifies points), evaluated at every raw pixel centre;
+  ``distortion_model`` ``plumb_bob``/``rational_polynomial`` or ``equidistant``; the Kalibr names ``radtan`` and
+  ``fisheye`` are accepted too): :meth:`EventRectifier.from_camera_info` /
+  :meth:`EventRectifier.from_camera_info_msg`, or :func:`forward_map_from_camera_info` for the map alone. The map
+  is computed by OpenCV (``cv2.undistortPointsIter`` / ``cv2.fisheye.undistortPoints`` with ``R`` and ``P``, as
+  ROS ``image_geometry`` rectifies points), evaluated at every raw pixel centre. ``cv2.initUndistortRectifyMap``
+  would give the *backward* map that ``cv2.remap`` needs, the wrong direction for events; eventvppstereo inverts
+  that backward map by fixed-point iterations, an approximation of what ``undistortPoints`` solves;
 * or as the identity for already rectified cameras: :meth:`EventRectifier.identity`.
 
 Applying it (:meth:`EventRectifier.apply`) follows the official code (eventvppstereo ``rectify_events`` +
@@ -18,7 +24,8 @@ Applying it (:meth:`EventRectifier.apply`) follows the official code (eventvppst
 **truncated** to integers (``astype(np.int32)``, i.e. floor for these non-negative values) — not rounded.
 The whole decision is precomputed per raw pixel into a lookup table, so ``apply`` is one numba pass with one
 table load per event. Events with raw coordinates outside the map are dropped too
-(``stats.dropped_raw_out_of_range``). Order, ``t`` and ``p`` are kept.
+(``stats.dropped_raw_out_of_range``), or refused with ``strict=True``. Order, ``t`` and ``p`` are kept.
+:meth:`EventRectifier.rectified_coordinates` gives the float coordinates instead (for bilinear splatting).
 
 Maps computed from ``CameraInfo`` have values within 1e-4 px of an integer snapped to it: OpenCV's float
 round-off would otherwise send, e.g., an identity calibration's pixel 5 to 4.9999999 and truncation to 4.
@@ -33,8 +40,14 @@ from levstereo_core.events import Events
 from levstereo_core.jit import kernel
 
 SUPPORTED_MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
+MODEL_ALIASES = {"radtan": "plumb_bob", "fisheye": "equidistant"}
+"""Kalibr / dataset names of the ROS distortion models."""
+SNAP_PX = 1e-4
+"""Computed map values this close to an integer are snapped to it (see the module docstring)."""
+UNDISTORT_CRITERIA = (3, 50, 1e-10)  # cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, epsilon
+"""Iterations of ``cv2.undistortPointsIter``: more than OpenCV's default 5, so that strong distortion at the
+image borders converges too."""
 _INVALID = np.uint32(0xFFFFFFFF)
-_SNAP_PX = 1e-4
 
 
 class RectifyError(ValueError):
@@ -129,12 +142,17 @@ class EventRectifier:
                                     str(msg.distortion_model) or "plumb_bob")
 
     # ------------------------------------------------------------------------------------------ applying
-    def apply(self, events: Events) -> Events:
-        """The rectified events (dropped ones removed; order, ``t`` and ``p`` kept)."""
+    def apply(self, events: Events, *, strict: bool = False) -> Events:
+        """The rectified events (dropped ones removed; order, ``t`` and ``p`` kept).
+
+        With ``strict``, events outside the raw sensor raise :class:`RectifyError` instead of being dropped.
+        """
         n = len(events)
         out = (np.empty(n, np.uint16), np.empty(n, np.uint16), np.empty(n, np.int64), np.empty(n, np.int8))
         k, outside, raw_bad = _apply_lut(events.x, events.y, events.t, events.p, self._lut, self.raw_width,
                                          self.raw_height, *out)
+        if strict and raw_bad:
+            self._raise_raw_out_of_range(events, int(raw_bad))
         k = int(k)
         s = self.stats
         s.events_in += n
@@ -146,10 +164,32 @@ class EventRectifier:
     rectify = apply  # the name the ROS nodes use
     __call__ = apply
 
+    def rectified_coordinates(self, events: Events) -> tuple[np.ndarray, np.ndarray]:
+        """Float rectified ``(x, y)`` of every event, float32 arrays of shape (n,) (NaN where the map has NaN;
+        nothing dropped). Raises :class:`RectifyError` for events outside the raw sensor."""
+        raw_bad = int(np.count_nonzero((events.x >= self.raw_width) | (events.y >= self.raw_height)))
+        if raw_bad:
+            self._raise_raw_out_of_range(events, raw_bad)
+        xy = self.forward_map[events.y, events.x]
+        return xy[:, 0].copy(), xy[:, 1].copy()
 
-def forward_map_from_camera_info(K, D, R, P, width: int, height: int,
-                                 distortion_model: str = "plumb_bob") -> np.ndarray:
-    """``(height, width, 2)`` float32 rectified coordinates of every raw pixel centre, computed by OpenCV."""
+    def _raise_raw_out_of_range(self, events: Events, count: int) -> None:
+        i = int(np.flatnonzero((events.x >= self.raw_width) | (events.y >= self.raw_height))[0])
+        raise RectifyError(f"{count} events lie outside the {self.raw_width}x{self.raw_height} rectify map (first at "
+                           f"index {i}: x={int(events.x[i])}, y={int(events.y[i])})")
+
+
+def forward_map_from_camera_info(K, D, R, P, width: int, height: int, distortion_model: str = "plumb_bob", *,
+                                 snap_px: float = SNAP_PX) -> np.ndarray:
+    """``(height, width, 2)`` float32 rectified coordinates of every raw pixel centre, computed by OpenCV.
+
+    Args:
+        K: 3x3 raw intrinsics; D: distortion coefficients (plumb_bob: k1, k2, p1, p2[, k3[, …]]; equidistant:
+            k1..k4); R: 3x3 rectifying rotation; P: 3x4 rectified projection (``[I | 0]`` gives the
+            undistorted normalised coordinates of each pixel instead).
+        distortion_model: one of :data:`SUPPORTED_MODELS` or :data:`MODEL_ALIASES`.
+        snap_px: values closer than this to an integer are set to it (0 keeps OpenCV's values).
+    """
     import cv2
 
     K = _matrix(K, (3, 3), "K")
@@ -160,11 +200,11 @@ def forward_map_from_camera_info(K, D, R, P, width: int, height: int,
         raise RectifyError(f"image size must be positive, got {width}x{height}")
     ys, xs = np.mgrid[0:height, 0:width]
     pts = np.stack([xs.ravel(), ys.ravel()], axis=-1).astype(np.float64).reshape(-1, 1, 2)
-    model = distortion_model.lower()
+    model = MODEL_ALIASES.get(distortion_model.lower(), distortion_model.lower())
     if model in ("plumb_bob", "rational_polynomial"):
         if D.size not in (0, 4, 5, 8, 12, 14):
             raise RectifyError(f"{model} needs 4, 5, 8, 12 or 14 distortion coefficients, got {D.size}")
-        rect = cv2.undistortPoints(pts, K, D if D.size else None, R=R, P=P)
+        rect = cv2.undistortPointsIter(pts, K, D if D.size else np.zeros(5), R, P, UNDISTORT_CRITERIA)
     elif model == "equidistant":
         if D.size != 4:
             raise RectifyError(f"equidistant needs 4 distortion coefficients (k1..k4), got {D.size}")
@@ -173,8 +213,9 @@ def forward_map_from_camera_info(K, D, R, P, width: int, height: int,
         raise RectifyError(f"unsupported distortion model {distortion_model!r}; supported: "
                            f"{', '.join(SUPPORTED_MODELS)}")
     fmap = rect.reshape(height, width, 2)
-    nearest = np.rint(fmap)
-    fmap = np.where(np.abs(fmap - nearest) < _SNAP_PX, nearest, fmap)
+    if snap_px > 0:
+        nearest = np.rint(fmap)
+        fmap = np.where(np.abs(fmap - nearest) < snap_px, nearest, fmap)
     return fmap.astype(np.float32)
 
 

@@ -87,9 +87,14 @@ def test_camera_info_map_matches_opencv_and_rectifies_events():
     rect = EventRectifier.from_camera_info_msg(msg)
     xs = np.array([0, 100, 319, 500, 639, 20])
     ys = np.array([0, 50, 240, 400, 479, 470])
-    expect = cv2.undistortPoints(np.stack([xs, ys], -1).astype(np.float64).reshape(-1, 1, 2), K, np.array(D),
-                                 R=R, P=P).reshape(-1, 2)
+    # converged OpenCV (cv2.undistortPoints' default 5 iterations are ~11 px off at this camera's corners)
+    expect = cv2.undistortPointsIter(np.stack([xs, ys], -1).astype(np.float64).reshape(-1, 1, 2), K, np.array(D),
+                                     R, P, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)).reshape(-1, 2)
     assert np.allclose(rect.forward_map[ys, xs], expect, atol=1e-3)
+    # the map inverts the camera: the rectified points, projected back through R and the distortion, are the pixels
+    rays = np.hstack([expect, np.ones((len(xs), 1))]) @ np.linalg.inv(P[:, :3]).T @ R
+    back, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.array(D))
+    assert np.allclose(back.reshape(-1, 2), np.stack([xs, ys], -1), atol=1e-3)
     out = rect.apply(ev(xs, ys))
     inside = (expect[:, 0] >= 0) & (expect[:, 0] < 640) & (expect[:, 1] >= 0) & (expect[:, 1] < 480)
     assert inside.sum() < len(xs)  # the corners of this barrel-distorted, rotated camera leave the image
@@ -116,3 +121,33 @@ def test_unsupported_model_and_bad_calibration():
         forward_map_from_camera_info(K, [0] * 5, np.eye(3), K, 64, 48)
     with pytest.raises(RectifyError, match="4 distortion coefficients"):
         forward_map_from_camera_info(K, [0] * 5, np.eye(3), P, 64, 48, "equidistant")
+
+
+def test_kalibr_model_names_and_normalised_coordinates():
+    D = [-0.1, 0.05, 0.001, 0.0005]
+    P = np.hstack([K, np.zeros((3, 1))])
+    assert np.array_equal(forward_map_from_camera_info(K, D, np.eye(3), P, 64, 48, "radtan"),
+                          forward_map_from_camera_info(K, D, np.eye(3), P, 64, 48, "plumb_bob"))
+    assert np.array_equal(forward_map_from_camera_info(K, D, np.eye(3), P, 64, 48, "fisheye"),
+                          forward_map_from_camera_info(K, D, np.eye(3), P, 64, 48, "equidistant"))
+    # P = [I | 0]: undistorted normalised coordinates; snap_px=0 keeps OpenCV's values (no snapping to integers)
+    rays = forward_map_from_camera_info(K, [0, 0, 0, 0], np.eye(3), np.hstack([np.eye(3), np.zeros((3, 1))]), 640, 480,
+                                        snap_px=0.0)
+    assert rays[239, 319] == pytest.approx([-0.5 / 300, -0.5 / 300], abs=1e-9)
+    assert rays[0, 0] == pytest.approx([-319.5 / 300, -239.5 / 300], abs=1e-6)
+
+
+def test_strict_apply_and_float_coordinates():
+    m = grid_map(dx=0.25, dy=0.5)
+    m[1, 2] = np.nan
+    r = EventRectifier(m)
+    e = ev([0, 2, 7], [0, 1, 5])
+    x, y = r.rectified_coordinates(e)
+    assert x.dtype == np.float32 and x[0] == 0.25 and y[0] == 0.5 and np.isnan(x[1]) and (x[2], y[2]) == (7.25, 5.5)
+    assert r.apply(e, strict=True).x.tolist() == [0, 7]  # NaN: dropped as outside, not an error
+    bad = ev([0, 8], [0, 0])
+    with pytest.raises(RectifyError, match=r"1 events lie outside the 8x6 rectify map \(first at index 1: x=8, y=0\)"):
+        r.apply(bad, strict=True)
+    with pytest.raises(RectifyError, match="outside the 8x6 rectify map"):
+        r.rectified_coordinates(bad)
+    assert r.apply(bad).x.tolist() == [0] and r.stats.dropped_raw_out_of_range == 1

@@ -28,9 +28,9 @@ from .errors import DatasetFormatError, first_existing, h5_dataset, open_h5, rea
 from .eventfile import DSEC_EVENTS_LAYOUT, MAX_ABS_US, NS_PER_US, MsIndexedEvents
 from ..geometry import HintMap, disparity_to_points
 from ..pointcloud import PointCloudError, read_fields
+from ..rectify import EventRectifier
 from .poses import is_rigid, is_rotation
 from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
-from .rectify import rectified_coordinates, rectify_events
 
 WIDTH, HEIGHT = 640, 480  # every real DSEC event camera; the reader takes the size from cam_to_cam.yaml
 SIDES = ("left", "right")
@@ -406,6 +406,7 @@ class DsecSequence:
         self._events: dict[str, MsIndexedEvents] = {}
         self._rectify_map_paths = {}
         self._rectify_maps: dict[str, np.ndarray] = {}
+        self._rectifiers: dict[str, EventRectifier] = {}
         try:
             for side in SIDES:
                 self._open_events(side)
@@ -534,13 +535,21 @@ class DsecSequence:
                 self._rectify_maps[side] = read_slice(ds, ()).astype(np.float32)
         return self._rectify_maps[side]
 
+    def rectifier(self, side: str) -> EventRectifier:
+        """The :class:`~levstereo_core.rectify.EventRectifier` of one camera's forward map (built once)."""
+        side = _check_side(side)
+        if side not in self._rectifiers:
+            self._rectifiers[side] = EventRectifier(self.rectify_map(side))
+        return self._rectifiers[side]
+
     def rectify(self, side: str, events: Events) -> Events:
-        """Events in rectified integer coordinates (truncated; those leaving the image dropped)."""
-        return rectify_events(events, self.rectify_map(side), self.width, self.height)
+        """Events in rectified integer coordinates (truncated; those leaving the image dropped); events outside
+        the raw sensor raise :class:`~levstereo_core.rectify.RectifyError`."""
+        return self.rectifier(side).apply(events, strict=True)
 
     def rectified_coordinates(self, side: str, events: Events) -> tuple[np.ndarray, np.ndarray]:
         """Float rectified (x, y) per event, for consumers that splat bilinearly (DSEC's voxel grid)."""
-        return rectified_coordinates(events, self.rectify_map(side))
+        return self.rectifier(side).rectified_coordinates(events)
 
     def camera_model(self, side: str) -> RawCameraModel:
         """K, D, R, P of one raw event camera (what its ROS ``CameraInfo`` carries)."""

@@ -296,7 +296,7 @@ def make_dsec_sequence(root: Path, name: str = "zurich_city_00_a", *, seed: int 
     written, one sweep per GT frame, built from the hint pixels. ``rectify_map_names`` gives the map file name of
     the left and the right camera (both spellings by default).
     """
-    from .rectify import forward_rectify_map
+    from ..rectify import forward_map_from_camera_info
 
     rng = np.random.default_rng(seed)
     params = dsec_camera_params(width, height)
@@ -311,8 +311,8 @@ def make_dsec_sequence(root: Path, name: str = "zurich_city_00_a", *, seed: int 
         write_dsec_events_h5(seq / "events" / side / "events.h5", ev["x"], ev["y"], ev["t"], ev["p"], offsets[side])
         fx.events[side] = ev
         fx.t_offset_us[side] = offsets[side]
-        rmap = forward_rectify_map(params.K_raw[side], params.D_raw[side], params.R_rect[side], params.P[side],
-                                   width, height)
+        rmap = forward_map_from_camera_info(params.K_raw[side], params.D_raw[side], params.R_rect[side],
+                                            params.P[side], width, height)
         fx.rectify_maps[side] = rmap
         fx.rectify_map_files[side] = write_rectify_map_h5(seq / "events" / side / map_name, rmap)
     _yaml_dump(seq / "calibration" / "cam_to_cam.yaml", params.cam_to_cam)
@@ -623,10 +623,11 @@ def make_m3ed_sequence(folder: Path, name: str = "car_urban_day_synthetic", *, s
             _write_m3ed_calib_lidar(o, T_cl)
             fx.ouster_ts_start = ts_start
 
-    from .rectify import forward_rectify_map
+    from ..rectify import forward_map_from_camera_info
 
-    rays_xy = forward_rectify_map(params.K["left"], params.D["left"], np.eye(3), np.hstack([np.eye(3), np.zeros((3, 1))]),
-                                  width, height).astype(np.float64)
+    rays_xy = forward_map_from_camera_info(params.K["left"], params.D["left"], np.eye(3),
+                                           np.hstack([np.eye(3), np.zeros((3, 1))]), width, height,
+                                           snap_px=0.0).astype(np.float64)
     rays = np.concatenate([rays_xy, np.ones((height, width, 1))], axis=-1)
     depth = []
     for T in Cn_T_C0:

@@ -37,7 +37,7 @@ from .errors import DatasetFormatError, h5_dataset, open_h5, read_slice, require
 from .eventfile import NS_PER_US, MsIndexedEvents, m3ed_events_layout
 from .poses import is_rigid, pose_at
 from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
-from .rectify import forward_rectify_map, rectified_coordinates, rectify_events
+from ..rectify import EventRectifier, forward_map_from_camera_info
 
 SIDES = ("left", "right")
 WIDTH, HEIGHT = 1280, 720  # real Prophesee EVK4 size; the reader takes the size from calib/resolution
@@ -298,6 +298,7 @@ class M3edSequence:
             raise DatasetFormatError(self.data_path, "prophesee/right/calib/T_to_prophesee_left",
                                      f"gives no usable rectified pair: {exc}") from None
         self._rectify_maps: dict[str, np.ndarray] = {}
+        self._rectifiers: dict[str, EventRectifier] = {}
         self._rays = None
         self._open_gt()
 
@@ -383,15 +384,24 @@ class M3edSequence:
             cam = self.cameras[side]
             r = self.rectification
             R, P = (r.R1, r.P1) if side == "left" else (r.R2, r.P2)
-            self._rectify_maps[side] = forward_rectify_map(cam.K, cam.D, R, P, self.width, self.height,
-                                                           cam.distortion_model)
+            self._rectify_maps[side] = forward_map_from_camera_info(cam.K, cam.D, R, P, self.width, self.height,
+                                                                    cam.distortion_model)
         return self._rectify_maps[side]
 
+    def rectifier(self, side: str) -> EventRectifier:
+        """The :class:`~levstereo_core.rectify.EventRectifier` of one camera's forward map (built once)."""
+        if side not in self._rectifiers:
+            self._rectifiers[side] = EventRectifier(self.rectify_map(side))
+        return self._rectifiers[side]
+
     def rectify(self, side: str, events: Events) -> Events:
-        return rectify_events(events, self.rectify_map(side), self.width, self.height)
+        """Events in rectified integer coordinates (truncated; those leaving the image dropped); events outside
+        the raw sensor raise :class:`~levstereo_core.rectify.RectifyError`."""
+        return self.rectifier(side).apply(events, strict=True)
 
     def rectified_coordinates(self, side: str, events: Events) -> tuple[np.ndarray, np.ndarray]:
-        return rectified_coordinates(events, self.rectify_map(side))
+        """Float rectified (x, y) per event (for bilinear splatting)."""
+        return self.rectifier(side).rectified_coordinates(events)
 
     def camera_model(self, side: str) -> RawCameraModel:
         """K, D, R, P of one raw Prophesee camera (what its ROS ``CameraInfo`` carries)."""
@@ -436,7 +446,8 @@ class M3edSequence:
         if self._rays is None:
             cam = self.cameras["left"]
             R_id, P_id = np.eye(3), np.hstack([np.eye(3), np.zeros((3, 1))])
-            m = forward_rectify_map(cam.K, cam.D, R_id, P_id, self.width, self.height, cam.distortion_model)
+            m = forward_map_from_camera_info(cam.K, cam.D, R_id, P_id, self.width, self.height, cam.distortion_model,
+                                             snap_px=0.0)
             xy = m.reshape(-1, 2).astype(np.float64)
             self._rays = np.hstack([xy, np.ones((xy.shape[0], 1))])
         return self._rays
