@@ -179,6 +179,27 @@ class EventRectifier:
                            f"index {i}: x={int(events.x[i])}, y={int(events.y[i])})")
 
 
+class RectifiesBySide:
+    """Mixin for a stereo sequence reader that provides ``rectify_map(side)`` (one camera's ``(H, W, 2)`` forward
+    map): an :class:`EventRectifier` per side, built on first use, and the readers' rectification methods."""
+
+    def rectifier(self, side: str) -> EventRectifier:
+        """The rectifier of one camera's forward map (built once)."""
+        built = self.__dict__.setdefault("_rectifiers", {})
+        if side not in built:
+            built[side] = EventRectifier(self.rectify_map(side))
+        return built[side]
+
+    def rectify(self, side: str, events: Events) -> Events:
+        """Events in rectified integer coordinates (truncated; those leaving the image dropped); events outside
+        the raw sensor raise :class:`RectifyError`."""
+        return self.rectifier(side).apply(events, strict=True)
+
+    def rectified_coordinates(self, side: str, events: Events) -> tuple[np.ndarray, np.ndarray]:
+        """Float rectified ``(x, y)`` per event, for consumers that splat bilinearly (DSEC's voxel grid)."""
+        return self.rectifier(side).rectified_coordinates(events)
+
+
 def forward_map_from_camera_info(K, D, R, P, width: int, height: int, distortion_model: str = "plumb_bob", *,
                                  snap_px: float = SNAP_PX) -> np.ndarray:
     """``(height, width, 2)`` float32 rectified coordinates of every raw pixel centre, computed by OpenCV.

@@ -28,7 +28,7 @@ from .errors import DatasetFormatError, first_existing, h5_dataset, open_h5, rea
 from .eventfile import DSEC_EVENTS_LAYOUT, MAX_ABS_US, NS_PER_US, MsIndexedEvents
 from ..geometry import HintMap, disparity_to_points
 from ..pointcloud import PointCloudError, read_fields
-from ..rectify import EventRectifier
+from ..rectify import RectifiesBySide
 from .poses import is_rigid, is_rotation
 from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
 
@@ -125,13 +125,18 @@ def yaml_vector(doc: dict, dotted_key: str, path: Path) -> np.ndarray:
     return arr
 
 
+def _nonblank_lines(path: Path, what: str) -> Iterator[tuple[int, str]]:
+    """(line number from 1, stripped text) of each non-blank line of a text file."""
+    for lineno, line in enumerate(read_text(path, what).splitlines(), start=1):
+        s = line.strip()
+        if s:
+            yield lineno, s
+
+
 def read_timestamps_us(path: Path, what: str = "GT timestamps") -> np.ndarray:
     """One integer µs time per line (blank lines ignored), strictly increasing; int64."""
     values = []
-    for lineno, line in enumerate(read_text(path, what).splitlines(), start=1):
-        s = line.strip()
-        if not s:
-            continue
+    for lineno, s in _nonblank_lines(path, what):
         try:
             value = int(s)
         except ValueError:
@@ -153,10 +158,7 @@ def read_timestamps_us(path: Path, what: str = "GT timestamps") -> np.ndarray:
 def read_float_lines(path: Path, what: str) -> np.ndarray:
     """One float per line (blank lines ignored); float64."""
     values = []
-    for lineno, line in enumerate(read_text(path, what).splitlines(), start=1):
-        s = line.strip()
-        if not s:
-            continue
+    for lineno, s in _nonblank_lines(path, what):
         try:
             values.append(float(s))
         except ValueError:
@@ -167,9 +169,8 @@ def read_float_lines(path: Path, what: str) -> np.ndarray:
 def read_test_split_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """The test split's ``<seq>.csv``: ``#`` header, then ``timestamp_us, file_index`` rows → (µs int64, index)."""
     ts, idx = [], []
-    for lineno, line in enumerate(read_text(path, "test-split evaluation timestamps").splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
+    for lineno, s in _nonblank_lines(path, "test-split evaluation timestamps"):
+        if s.startswith("#"):
             continue
         parts = [p.strip() for p in s.split(",")]
         if len(parts) != 2:
@@ -377,7 +378,7 @@ def read_velodyne_bag(bag_path: Path, topic: str = VELODYNE_TOPIC) -> Iterator[L
 
 
 # ---------------------------------------------------------------------------------------------- sequence
-class DsecSequence:
+class DsecSequence(RectifiesBySide):
     """One DSEC sequence folder (``train/<seq>`` or ``test/<seq>``), validated when opened.
 
     Args:
@@ -406,7 +407,6 @@ class DsecSequence:
         self._events: dict[str, MsIndexedEvents] = {}
         self._rectify_map_paths = {}
         self._rectify_maps: dict[str, np.ndarray] = {}
-        self._rectifiers: dict[str, EventRectifier] = {}
         try:
             for side in SIDES:
                 self._open_events(side)
@@ -534,22 +534,6 @@ class DsecSequence:
                                              f"got {ds.shape}")
                 self._rectify_maps[side] = read_slice(ds, ()).astype(np.float32)
         return self._rectify_maps[side]
-
-    def rectifier(self, side: str) -> EventRectifier:
-        """The :class:`~levstereo_core.rectify.EventRectifier` of one camera's forward map (built once)."""
-        side = _check_side(side)
-        if side not in self._rectifiers:
-            self._rectifiers[side] = EventRectifier(self.rectify_map(side))
-        return self._rectifiers[side]
-
-    def rectify(self, side: str, events: Events) -> Events:
-        """Events in rectified integer coordinates (truncated; those leaving the image dropped); events outside
-        the raw sensor raise :class:`~levstereo_core.rectify.RectifyError`."""
-        return self.rectifier(side).apply(events, strict=True)
-
-    def rectified_coordinates(self, side: str, events: Events) -> tuple[np.ndarray, np.ndarray]:
-        """Float rectified (x, y) per event, for consumers that splat bilinearly (DSEC's voxel grid)."""
-        return self.rectifier(side).rectified_coordinates(events)
 
     def camera_model(self, side: str) -> RawCameraModel:
         """K, D, R, P of one raw event camera (what its ROS ``CameraInfo`` carries)."""

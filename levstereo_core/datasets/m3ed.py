@@ -37,7 +37,7 @@ from .errors import DatasetFormatError, h5_dataset, open_h5, read_slice, require
 from .eventfile import NS_PER_US, MsIndexedEvents, m3ed_events_layout
 from .poses import is_rigid, pose_at
 from .records import DisparityFrame, LidarScan, RawCameraModel, plumb_bob_coefficients, ros_distortion_model
-from ..rectify import EventRectifier, forward_map_from_camera_info
+from ..rectify import RectifiesBySide, forward_map_from_camera_info
 
 SIDES = ("left", "right")
 WIDTH, HEIGHT = 1280, 720  # real Prophesee EVK4 size; the reader takes the size from calib/resolution
@@ -204,7 +204,7 @@ def sample_lidar_beams(xyz_lidar: np.ndarray, altitudes_deg: np.ndarray, pixel_a
     return ok[chosen], beam[chosen].astype(np.uint16)
 
 
-class M3edSequence:
+class M3edSequence(RectifiesBySide):
     """One M3ED sequence: a ``*_data.h5`` and (for training sequences) its ``*_depth_gt.h5``.
 
     Args:
@@ -298,7 +298,6 @@ class M3edSequence:
             raise DatasetFormatError(self.data_path, "prophesee/right/calib/T_to_prophesee_left",
                                      f"gives no usable rectified pair: {exc}") from None
         self._rectify_maps: dict[str, np.ndarray] = {}
-        self._rectifiers: dict[str, EventRectifier] = {}
         self._rays = None
         self._open_gt()
 
@@ -387,21 +386,6 @@ class M3edSequence:
             self._rectify_maps[side] = forward_map_from_camera_info(cam.K, cam.D, R, P, self.width, self.height,
                                                                     cam.distortion_model)
         return self._rectify_maps[side]
-
-    def rectifier(self, side: str) -> EventRectifier:
-        """The :class:`~levstereo_core.rectify.EventRectifier` of one camera's forward map (built once)."""
-        if side not in self._rectifiers:
-            self._rectifiers[side] = EventRectifier(self.rectify_map(side))
-        return self._rectifiers[side]
-
-    def rectify(self, side: str, events: Events) -> Events:
-        """Events in rectified integer coordinates (truncated; those leaving the image dropped); events outside
-        the raw sensor raise :class:`~levstereo_core.rectify.RectifyError`."""
-        return self.rectifier(side).apply(events, strict=True)
-
-    def rectified_coordinates(self, side: str, events: Events) -> tuple[np.ndarray, np.ndarray]:
-        """Float rectified (x, y) per event (for bilinear splatting)."""
-        return self.rectifier(side).rectified_coordinates(events)
 
     def camera_model(self, side: str) -> RawCameraModel:
         """K, D, R, P of one raw Prophesee camera (what its ROS ``CameraInfo`` carries)."""

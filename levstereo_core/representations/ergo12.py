@@ -208,20 +208,12 @@ def _hit_records(records, column, hits):
 
 
 @kernel
-def _empty_range(m, npix):
-    """Start of a channel's (min, max): pixels without a selected event hold 0, if there are any."""
-    return (0.0, 0.0) if m < npix else (np.inf, -np.inf)
-
-
-@kernel
 def _finish_polarity_variance(counts, hits, normalize, plane):
     """ch0, w0 polarity variance ``mean(p²) − mean(p)²`` with ``mean(p²) = c / c = 1`` exactly; the values
     replace the packed counts in place (as float64) and are reset to 0 by the write. Returns the number
     of pixels with an ON event."""
-    npix = counts.shape[0]
     m = _hit_pixels(counts, hits)
     values = counts.view(np.float64)
-    low, top = _empty_range(m, npix)
     on_pixels = 0
     for r in range(m):
         k = hits[r]
@@ -230,11 +222,8 @@ def _finish_polarity_variance(counts, hits, normalize, plane):
         n_off = c & (_ON_COUNT_UNIT - np.int64(1))
         on_pixels += n_on > 0
         mean = np.float64(n_on - n_off) / np.float64(n_on + n_off)
-        v = 1.0 - mean * mean
-        values[k] = v
-        low = min(low, v)
-        top = max(top, v)
-    _write_sparse(plane, hits, m, values, low, top, normalize)
+        values[k] = 1.0 - mean * mean
+    _write_sparse(plane, hits, m, values, normalize)
     return on_pixels
 
 
@@ -242,39 +231,36 @@ def _finish_polarity_variance(counts, hits, normalize, plane):
 def _finish_time_mean(w2_sums, hits, normalize, plane):
     """ch6, w2 ON time mean; the values replace the sums (reset to 0 with the counts by the write)."""
     m = _hit_records(w2_sums, 1, hits)
-    low, top = _empty_range(m, w2_sums.shape[0])
     for r in range(m):
         k = hits[r]
-        v = w2_sums[k, 0] / w2_sums[k, 1]
-        w2_sums[k, 0] = v
+        w2_sums[k, 0] = w2_sums[k, 0] / w2_sums[k, 1]
         w2_sums[k, 1] = 0.0
-        low = min(low, v)
-        top = max(top, v)
-    _write_sparse(plane, hits, m, w2_sums[:, 0], low, top, normalize)
+    _write_sparse(plane, hits, m, w2_sums[:, 0], normalize)
 
 
 @kernel
 def _finish_time_variance(w3_sums, hits, normalize, plane):
     """ch1, w3 OFF time variance (mean of squares minus squared mean); like :func:`_finish_time_mean`."""
     m = _hit_records(w3_sums, 2, hits)
-    low, top = _empty_range(m, w3_sums.shape[0])
     for r in range(m):
         k = hits[r]
         c = w3_sums[k, 2]
         mean = w3_sums[k, 0] / c
-        v = w3_sums[k, 1] / c - mean * mean
-        w3_sums[k, 0] = v
+        w3_sums[k, 0] = w3_sums[k, 1] / c - mean * mean
         w3_sums[k, 1] = 0.0
         w3_sums[k, 2] = 0.0
-        low = min(low, v)
-        top = max(top, v)
-    _write_sparse(plane, hits, m, w3_sums[:, 0], low, top, normalize)
+    _write_sparse(plane, hits, m, w3_sums[:, 0], normalize)
 
 
 @kernel
-def _write_sparse(plane, hits, m, values, low, top, normalize):
-    """``plane`` = the scaled float64 ``values`` at the ``m`` pixels ``hits``, the scaled 0 elsewhere; resets
-    ``values`` at those pixels to 0. ``low`` / ``top``: the plane's range (including the zeros)."""
+def _write_sparse(plane, hits, m, values, normalize):
+    """``plane`` = the scaled float64 ``values`` at the ``m`` pixels ``hits``, the scaled 0 elsewhere (the
+    channel's range includes that 0 when some pixel has no selected event); resets those ``values`` to 0."""
+    low, top = (0.0, 0.0) if m < plane.shape[0] else (np.inf, -np.inf)
+    for r in range(m):
+        v = values[hits[r]]
+        low = min(low, v)
+        top = max(top, v)
     span = top - low
     plane[:] = _scaled(0.0, low, span) if normalize else np.float32(0.0)
     for r in range(m):
