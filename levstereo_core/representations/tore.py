@@ -153,37 +153,42 @@ def _tore_known_range(x, y, p, t, width, depth, normalize, log_min, low, span, f
     """The common case, one backward pass writing final values: every group has an empty slot somewhere,
     so its maximum is the empty value and its minimum the value of its newest event (the scaling is
     monotone in the age). ``low`` / ``span`` float32 per group (span 0: the group is all ones); ``table``
-    (2, L) float32 scratch for the final value of each whole-µs age; other arguments as ``_tore_kernel``."""
-    npix = out.shape[1]
-    empty = _log_age(np.float32(np.inf), log_min)
-    for g in range(2):
-        fill = empty
-        if normalize:
-            fill = np.float32(1.0)  # (E − min) / (E − min), or the zero-range rule
-        out[g * depth:(g + 1) * depth, :] = fill
+    (2, L) float32 scratch for the final value of each whole-µs age; ``out`` the flat stack (2·depth·H·W + 1,)
+    float32 with one spare entry at the end; other arguments as ``_tore_kernel``."""
+    npix = filled.shape[0] // 2
+    # every slot starts empty: (E − min) / (E − min), or the zero-range rule, or E unscaled
+    out[:] = np.float32(1.0) if normalize else _log_age(np.float32(np.inf), log_min)
     table_len = table.shape[1]
-    for g in range(2):
-        for a in range(table_len):
-            table[g, a] = _final_value(np.float32(a), log_min, low[g], span[g], normalize)
+    for a in range(table_len):
+        v = _log_age(np.float32(a), log_min)  # the log once per age, for both groups
+        table[0, a] = _scaled_in_group(v, low[0], span[0], normalize)
+        table[1, a] = _scaled_in_group(v, low[1], span[1], normalize)
     sample_time = t[t.shape[0] - 1]
+    spare = out.shape[0] - 1
     for i in range(t.shape[0] - 1, -1, -1):
         g = 1 - np.int64(p[i])
         k = np.int64(y[i]) * width + np.int64(x[i])
-        slot = filled[g * npix + k]
-        if slot < depth:
-            filled[g * npix + k] = slot + 1
-            dt = sample_time - t[i]
-            age = dt // 1000
-            if age * 1000 == dt and age < table_len:
-                v = table[g, age]
-            else:
-                v = _final_value(_age_us(sample_time, t[i]), log_min, low[g], span[g], normalize)
-            out[g * depth + slot, k] = v
+        slot = np.int64(filled[g * npix + k])
+        # Branch-free (whether a queue is full is unpredictable): a full queue keeps its length and its
+        # event's value goes to the spare entry.
+        queued = np.int64(slot < depth)
+        filled[g * npix + k] = slot + queued
+        dt = sample_time - t[i]
+        age = dt // 1000
+        if age * 1000 == dt and age < table_len:
+            v = table[g, age]
+        else:
+            v = _final_value(_age_us(sample_time, t[i]), log_min, low[g], span[g], normalize)
+        out[spare + queued * ((g * depth + slot) * npix + k - spare)] = v
 
 
 @kernel
 def _final_value(age_us, log_min, low, span, normalize):
-    v = _log_age(age_us, log_min)
+    return _scaled_in_group(_log_age(age_us, log_min), low, span, normalize)
+
+
+@kernel
+def _scaled_in_group(v, low, span, normalize):
     if not normalize:
         return v
     return (v - low) / span if span > 0 else np.float32(1.0)
@@ -216,7 +221,6 @@ def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreCo
     # Age table only where it saves work: fewer whole-µs ages than events that could be queued.
     oldest_us = window.duration_ns // 1000
     table_len = oldest_us + 1 if oldest_us + 1 <= min(window.n, TABLE_CAP) else 0
-    out = np.empty((2 * depth, npix), np.float32)
     n_on = int(np.count_nonzero(events.p))
     if max(n_on, window.n - n_on) < depth * npix:  # both groups have an empty slot: the range is known
         empty = _log_age(np.float32(np.inf), log_min)
@@ -224,10 +228,12 @@ def to_tore(events: Events, height: int, width: int, config: ToreConfig = ToreCo
         low = np.array([_log_age(a, log_min) if np.isfinite(a) else empty for a in newest], np.float32)
         span = (np.float32(empty) - low).astype(np.float32)
         table = scratch("tore.table", (2, table_len), np.float32)
+        out = np.empty(2 * depth * npix + 1, np.float32)
         _tore_known_range(events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize),
                           log_min, low, span, filled, table, out)
-    else:
-        table = scratch("tore.table", table_len, np.float32)
-        _tore_kernel(events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize),
-                     log_min, filled, table, out)
+        return out[:2 * depth * npix].reshape(2 * depth, height, width)
+    out = np.empty((2 * depth, npix), np.float32)
+    table = scratch("tore.table", table_len, np.float32)
+    _tore_kernel(events.x, events.y, events.p, events.t, int(width), depth, bool(config.normalize),
+                 log_min, filled, table, out)
     return out.reshape(2 * depth, height, width)
