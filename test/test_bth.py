@@ -382,3 +382,103 @@ def test_parallel_merge_gives_the_same_streams(rng):
     a = bth(left, right, hints, t_z=0, config=BTHConfig(parallel_merge=True), rng=np.random.default_rng(1))
     b = bth(left, right, hints, t_z=0, rng=np.random.default_rng(1))
     assert a[0].equals(b[0]) and a[1].equals(b[1])
+
+
+# ------------------------------------------------------------------------------ pure-numpy reference, all options
+def _reference_bth(left, right, hints, cfg, t_z, seed):
+    """Spec §2 written out hint by hint in Python (with the sorted insert and the paper's timing), merged with
+    numpy one slot after another, drawing slots, copy counts and polarities in the implementation's order."""
+    height, width = hints.shape
+    rng = np.random.default_rng(seed)
+    xs, ys, ds = hint_points(hints)
+    if cfg.mask_occlusions:
+        keep = visible_hints(xs, ys, ds, height, width)
+        xs, ys, ds = xs[keep], ys[keep], ds[keep]
+    n = len(xs)
+    t_minus, t_plus = window(left, right)
+    shift = cfg.official_shift_ns if cfg.official_timing else 0
+    if cfg.mode == "repeated":
+        times = slot_times(t_minus, t_plus, cfg.num_slots, official=cfg.official_timing).tolist()
+        slots = rng.integers(0, cfg.num_slots, size=n, dtype=np.int64)
+    else:
+        times = [min(int(t_z) - shift, t_plus)]
+        slots = np.zeros(n, dtype=np.int64)
+    copies = (rng.integers(cfg.copies, cfg.copies_max + 1, size=n, dtype=np.int32) if cfg.copies_max
+              else np.full(n, cfg.copies))
+    k_max = cfg.copies_max or cfg.copies
+    half, side = (cfg.patch_size - 1) // 2, cfg.patch_size
+    pol = rng.integers(0, 2, size=(n, 1 if cfg.uniform_polarities else k_max, 1 if cfg.uniform_patch else side ** 2),
+                       dtype=np.int8)
+    length = t_plus - t_minus
+    blocks = ([[] for _ in times], [[] for _ in times])
+    for i in range(n):
+        x, y, d = int(xs[i]), int(ys[i]), float(ds[i])
+        d0, d1, f = int(np.floor(d)), int(np.ceil(d)), d - np.floor(d)
+        s = int(slots[i])
+        r = (times[s] - t_minus) / length if length > 0 else 1.0
+        K = int(copies[i])
+        for k in range(K):
+            if cfg.splatting == "none":
+                xc = x - int(np.rint(d))
+            elif cfg.splatting == "spatial":
+                xc = x - d0 if k < K - int(np.rint(f * K)) else x - d1
+            elif 1 - f >= f:
+                xc = x - d1 if r < f else x - d0
+            else:
+                xc = x - d0 if r < 1 - f else x - d1
+            for dy in range(-half, half + 1):
+                for dx in range(-half, half + 1):
+                    if 0 <= y + dy < height and 0 <= x + dx < width:
+                        p = int(pol[i, 0 if cfg.uniform_polarities else k,
+                                    0 if cfg.uniform_patch else (dy + half) * side + dx + half])
+                        blocks[0][s].append((x + dx, y + dy, times[s], p))
+                        if 0 <= xc + dx < width:
+                            blocks[1][s].append((xc + dx, y + dy, times[s], p))
+    out = []
+    for v, stream in enumerate((left, right)):
+        if cfg.count_mode == "keep_total":
+            stream = stream[min(sum(len(b) for b in blocks[v]), len(stream)):]
+        cols = [stream.x.astype(np.int64), stream.y.astype(np.int64), stream.t, stream.p.astype(np.int64)]
+        for s in np.argsort(times, kind="stable"):  # slot times are non-decreasing; equal times keep slot order
+            if not blocks[v][s]:
+                continue
+            at = int(np.searchsorted(cols[2], times[s], side="right"))
+            block = np.array(blocks[v][s], dtype=np.int64)
+            cols = [np.concatenate([c[:at], block[:, j], c[at:]]) for j, c in enumerate(cols)]
+        out.append(Events(x=cols[0], y=cols[1], t=cols[2], p=cols[3]))
+    return out
+
+
+REFERENCE_CONFIGS = [
+    BTHConfig(),
+    BTHConfig(mode="single"),
+    BTHConfig(mask_occlusions=False, official_timing=True),
+    BTHConfig(splatting="spatial", copies=3, uniform_polarities=False),
+    BTHConfig(splatting="temporal", uniform_patch=True, mask_occlusions=False),
+    BTHConfig(copies=1, copies_max=3, patch_size=5),
+    BTHConfig(count_mode="keep_total"),
+    BTHConfig(mode="single", count_mode="keep_total", official_timing=True),
+    BTHConfig(parallel_merge=True),
+    BTHConfig(parallel_merge=True, mode="single", splatting="spatial", mask_occlusions=False),
+]
+
+
+@pytest.mark.parametrize("cfg", REFERENCE_CONFIGS)
+@pytest.mark.parametrize("n_events", [300, 110_000])
+def test_equals_the_pure_numpy_reference(rng, cfg, n_events):
+    """Every option against the reference, on hints that reach all four borders; 300 events make the fictitious
+    events outnumber the real ones, 110 000 + 100 000 split each stream into several work units of the merge
+    and, with parallel_merge, share them with the helper thread."""
+    height, width = 48, 96
+    hints = np.zeros((height, width), np.float32)
+    idx = rng.choice(height * width, 260, replace=False)
+    hints.reshape(-1)[idx] = rng.uniform(0.3, 40.0, 260).astype(np.float32)
+    hints[0, 0], hints[height - 1, width - 1], hints[20, 2], hints[30, width - 1] = 1.5, 7.25, 9.0, 3.5
+    left = _stream(rng, n_events, 1_000, 9_000_000, width=width, height=height)
+    right = _stream(rng, n_events - n_events // 11, 400_000, 8_700_000, width=width, height=height)
+    t_z = 6_000_000
+    ref_l, ref_r = _reference_bth(left, right, hints, cfg, t_z, seed=21)
+    out_l, out_r = bth(left, right, hints, t_z=t_z, config=cfg, rng=np.random.default_rng(21))
+    assert len(out_l) > len(left) or cfg.count_mode == "keep_total"
+    assert out_l.equals(ref_l) and out_r.equals(ref_r)
+    assert out_l.is_time_sorted() and out_r.is_time_sorted()

@@ -175,6 +175,7 @@ def test_deterministic_and_hintmap_and_2d(rng):
 def _reference_vsh(left, right, hints, cfg, seed):
     """Spec §4.3 written out in Python (with the documented fixes), drawing values as the implementation."""
     L, R = left.astype(np.float32).copy(), right.astype(np.float32).copy()
+    C, H, W = L.shape  # noqa: N806 (the shapes of this scene)
     lo, hi = value_range(L, R, cfg)
     xs, ys, ds = hint_points(hints)
     occ = ~visible_hints(xs, ys, ds, H, W) if cfg.mask_occlusions else np.zeros(len(xs), bool)
@@ -243,3 +244,37 @@ def test_inplace_and_outputs_are_independent(rng):
     assert i_l is w_l and i_r is w_r
     np.testing.assert_array_equal(i_l, a_l)
     np.testing.assert_array_equal(i_r, a_r)
+
+
+def test_larger_scene_with_several_range_units_matches_the_reference(rng):
+    """A 4×128×160 scene: both stacks split into several units of the min/max pass, and interior hints of both
+    kinds (visible and occluded, fractional disparity) that take the unrolled 3×3 path of the sweep."""
+    c, h, w = 4, 128, 160
+    left = rng.uniform(-2, 3, (c, h, w)).astype(np.float32)
+    right = rng.uniform(-3, 2, (c, h, w)).astype(np.float32)
+    hints = np.where(rng.random((h, w)) < 0.02, rng.uniform(0.3, 40, (h, w)), 0).astype(np.float32)
+    hints[0, 7], hints[h - 1, w - 1], hints[60, 1] = 3.5, 12.25, 0.75  # borders: the general path
+    xs, ys, ds = hint_points(hints)
+    occ = ~visible_hints(xs, ys, ds, h, w)
+    d0 = np.floor(ds)
+    unrolled = (np.ceil(ds) == d0 + 1) & (ys >= 1) & (ys <= h - 2) & (xs >= 1) & (xs <= w - 2) & (xs - 2 - d0 >= 0)
+    assert (unrolled & occ).sum() > 5 and (unrolled & ~occ).sum() > 50 and (~unrolled).sum() > 5
+    for cfg in (VSHConfig(), VSHConfig(uniform_patch=False, splatting=False)):
+        ref_l, ref_r = _reference_vsh(left, right, hints, cfg, seed=5)
+        out_l, out_r = vsh(left, right, hints, config=cfg, rng=np.random.default_rng(5))
+        np.testing.assert_array_equal(out_l, ref_l)
+        np.testing.assert_array_equal(out_r, ref_r)
+        w_l, w_r = left.copy(), right.copy()
+        vsh(w_l, w_r, hints, config=cfg, rng=np.random.default_rng(5), inplace=True)
+        np.testing.assert_array_equal(w_l, ref_l)
+        np.testing.assert_array_equal(w_r, ref_r)
+
+
+def test_inplace_refuses_stacks_that_share_memory(rng):
+    both = rng.uniform(0, 1, (C, H, W)).astype(np.float32)
+    hints = _hints((20, 10, 4.5))
+    with pytest.raises(VSHError, match="share memory"):
+        vsh(both, both, hints, inplace=True)
+    pair = rng.uniform(0, 1, (2, C, H, W)).astype(np.float32)  # two halves of one array are fine
+    out_l, out_r = vsh(pair[0], pair[1], hints, inplace=True)
+    assert out_l.base is pair and out_r.base is pair

@@ -34,21 +34,24 @@ Where we differ from the official code (intentionally, the paper's intent):
 * with ``uniform_polarities=False`` each copy draws fresh polarities, as the official code; with True (default)
   the same pattern is reused for all K copies, so the K copies are exact duplicates (spec §8.3).
 
-Speed by design: hints are extracted once, occlusion is tested on the hint list, all fictitious events of all
-slots are generated in one numba pass directly into slot order (a counting sort: slot times are increasing),
-and each stream gets ONE O(N + M) merge made of 2B + 1 contiguous block copies (binary search per slot), the
-sortedness check fused into the timestamp copy. The two merges are independent and memory-bound; with
-``parallel_merge`` the right one runs on a second thread (off by default: measured a marginal gain with a free
-core and a clear loss on an oversubscribed machine). The output buffers are recycled
-(``_pool``) so the merge does not pay a page fault per 4 KiB of output. There is no fused "stack from merged
-stream" path: the materialised merge is already memory-bandwidth bound, and a fused path would have to be
-written once per representation.
+Speed by design: hints are extracted once and occlusion is tested on the hint list; the counts of fictitious
+events per slot and view come first (O(1) per copy), and with them and one binary search per slot (the cuts)
+every slot block's final position in the merged stream. Each stream then gets ONE O(N + M) pass without any
+intermediate array: the fictitious events are written straight into the output (their slot times as one fill
+per block) and every real event is copied once, shifted by the blocks before it, the sortedness check fused
+into the timestamp copy (:class:`_Merge`). The pass is cut into independent work units (the two views'
+fictitious events, 64 K real events each) that the calling thread shares with a helper thread when
+``parallel_merge`` is set and a core is free (``_share``: on a busy machine the caller simply does all units,
+it never waits for a thread that did not start); then the real events up to the first slot time — about half
+of them — are copied while the hints are still being tested. The output buffers are recycled (``_pool``), so
+the merge does not pay a page fault per 4 KiB of output. Results are bit-identical whichever thread copies what.
+
+There is no fused "stack from the merged stream" path: it would have to be written once per representation
+(in ``representations``, not here), and all it could save is the merge itself, which already runs at the
+memcpy floor of the two streams (see ``bench.hallucination``).
 """
 from __future__ import annotations
 
-import concurrent.futures
-import os
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,7 +59,10 @@ import numpy as np
 from levstereo_core.config import ConfigError, param
 from levstereo_core.events import Events
 from levstereo_core.geometry import HintMap, hint_points
+from levstereo_core.hallucination import _share
 from levstereo_core.hallucination._pool import OUTPUT_POOL
+from levstereo_core.hallucination._intrinsics import fetch_add
+from levstereo_core.hallucination._share import claim, finished
 from levstereo_core.jit import kernel
 from levstereo_core.occlusion import visible_hints
 
@@ -236,11 +242,16 @@ def _count_events(xs, ys, ds, slots, copies, slot_r, splat, half, height, width,
 
 
 @kernel
-def _write_events(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height, width, pol,
-                  cur_l, cur_r, lx_out, ly_out, lt_out, lp_out, rx_out, ry_out, rt_out, rp_out):
-    """Write every fictitious event at its slot's cursor (cursors start at the slot offsets)."""
-    pa = pol.shape[1]  # 1 = pattern shared by the copies, else one per copy
-    pb = pol.shape[2]  # 1 = one polarity per patch, else one per patch pixel
+def _write_view(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height, width, pol, right_view,
+                block_start, block_count, ox, oy, ot, op):
+    """Write one view's fictitious events straight into the merged output, slot ``s`` from ``block_start[s]`` on
+    (the slot blocks' final positions, ``block_count[s]`` events each). Hints, copies and patch pixels in the
+    official order; the right view skips the patch pixels whose column is outside the image."""
+    for s in range(slot_t.shape[0]):  # a block shares its slot's time: one fill instead of a store per event
+        ot[block_start[s]:block_start[s] + block_count[s]] = slot_t[s]
+    cursor = block_start.copy()
+    per_copy = np.int64(pol.shape[1] > 1)  # 0 = pattern shared by the copies, else one per copy
+    per_pixel = np.int64(pol.shape[2] > 1)  # 0 = one polarity per patch, else one per patch pixel
     side = 2 * half + 1
     for i in range(xs.shape[0]):
         x = np.int64(xs[i])
@@ -248,35 +259,45 @@ def _write_events(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height
         d = np.float64(ds[i])
         f = d - np.floor(d)
         s = slots[i]
-        t = slot_t[s]
         K = np.int64(copies[i])
-        cl = cur_l[s]  # cursors in registers for the whole hint (no store/load chain per event)
-        cr = cur_r[s]
+        c = cursor[s]  # in a register for the whole hint
         y_lo = max(y - half, 0)
         y_hi = min(y + half, height - 1)
         x_lo = max(x - half, 0)
         x_hi = min(x + half, width - 1)
         for k in range(K):
-            xc = _right_column(x, d, f, splat, k, K, slot_r[s])
-            ka = k if pa > 1 else 0
+            shift = x - _right_column(x, d, f, splat, k, K, slot_r[s]) if right_view else 0
+            # patch columns whose column in this view, lx − shift, is inside the image
+            a = max(x_lo, shift)
+            b = min(x_hi, width - 1 + shift)
+            pk = pol[i, k * per_copy]
             for ly in range(y_lo, y_hi + 1):
                 row = (ly - y + half) * side - x + half
-                for lx in range(x_lo, x_hi + 1):
-                    p = pol[i, ka, row + lx if pb > 1 else 0]
-                    lx_out[cl] = lx
-                    ly_out[cl] = ly
-                    lt_out[cl] = t
-                    lp_out[cl] = p
-                    cl += 1
-                    rx = xc + lx - x
-                    if rx >= 0 and rx <= width - 1:
-                        rx_out[cr] = rx
-                        ry_out[cr] = ly
-                        rt_out[cr] = t
-                        rp_out[cr] = p
-                        cr += 1
-        cur_l[s] = cl
-        cur_r[s] = cr
+                for lx in range(a, b + 1):
+                    ox[c] = lx - shift
+                    oy[c] = ly
+                    op[c] = pk[(row + lx) * per_pixel]
+                    c += 1
+        cursor[s] = c
+
+
+@kernel
+def _slot_cuts(real_t, start, slot_t, cuts):
+    """cuts[s] = first index >= ``start`` of ``real_t`` with ``t > τ_s`` (binary searches; non-decreasing even
+    for unsorted input, so the merge stays in bounds before the sortedness error is raised)."""
+    lo_bound = start
+    for s in range(slot_t.shape[0]):
+        lo = lo_bound
+        hi = real_t.shape[0]
+        tau = slot_t[s]
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if real_t[mid] <= tau:
+                lo = mid + 1
+            else:
+                hi = mid
+        cuts[s] = lo
+        lo_bound = lo
 
 
 @kernel
@@ -301,36 +322,101 @@ def _copy_counting(real_t, lo, hi, start, out_t, dst):
 
 
 @kernel
-def _merge_times(real_t, start, fake_t, slot_t, slot_off, out_t, cuts):
-    """The timestamp part of the merge of ``real_t[start:]`` with the slot blocks, fused with its sortedness check.
+def _copy_block(src, lo, hi, out, dst):
+    """out[dst:dst + hi − lo] = src[lo:hi] (zero-based views: vectorised)."""
+    a = src[lo:hi]
+    b = out[dst:dst + hi - lo]
+    for i in range(hi - lo):
+        b[i] = a[i]
 
-    ``cuts[s]`` receives the first index of ``real_t`` with ``t > τ_s`` (binary search; meaningful only for
-    sorted input). Returns the number of time decreases in ``real_t[start:]`` (0 = sorted).
-    """
-    n_real = real_t.shape[0]
+
+@kernel
+def _copy_real(rx, ry, rt, rp, start, cuts, off, lo, hi, ox, oy, ot, op):
+    """Copy the real events ``lo <= i < hi`` (``i >= start``) to their merged positions: real segment ``k``
+    (between the cuts of slots k − 1 and k) is shifted by the ``off[k]`` fictitious events of the slots before it
+    (``off`` has one entry per slot and a last one). Returns the number of time decreases among them (0 = sorted)."""
+    n_slots = off.shape[0] - 1
     decreases = 0
-    src = start
-    dst = 0
-    for s in range(slot_t.shape[0]):
-        lo = src
-        hi = n_real
-        tau = slot_t[s]
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            if real_t[mid] <= tau:
-                lo = mid + 1
-            else:
-                hi = mid
-        cuts[s] = lo
-        decreases += _copy_counting(real_t, src, lo, start, out_t, dst)
-        dst += lo - src
-        src = lo
-        a = slot_off[s]
-        b = slot_off[s + 1]
-        out_t[dst:dst + b - a] = fake_t[a:b]
-        dst += b - a
-    decreases += _copy_counting(real_t, src, n_real, start, out_t, dst)
+    seg_lo = start
+    for k in range(n_slots + 1):
+        seg_hi = cuts[k] if k < n_slots else rt.shape[0]
+        a = max(seg_lo, lo)
+        b = min(seg_hi, hi)
+        if a < b:
+            dst = a - start + off[k]
+            decreases += _copy_counting(rt, a, b, start, ot, dst)
+            _copy_block(rx, a, b, ox, dst)
+            _copy_block(ry, a, b, oy, dst)
+            _copy_block(rp, a, b, op, dst)
+        seg_lo = seg_hi
     return decreases
+
+
+@kernel
+def _layout(xs, ys, ds, slots, copies, slot_t, t_minus, length, splat, half, height, width, keep_total, left_t,
+            right_t, slot_r, plan):
+    """Everything the merge needs to know, in one call: the slots' normalised times ``slot_r`` and the ``plan``
+    rows (int64, B + 1 columns): 0/1 fictitious events per slot (left/right), 2/3 the exclusive prefix sums (the
+    shift of each real segment; last = total), 4/5 the cuts, 6/7 where each slot's block starts in the output.
+    With ``keep_total`` as many of the oldest real events as there are fictitious ones are dropped. Returns the
+    first real event kept in each stream."""
+    n_slots = slot_t.shape[0]
+    for s in range(n_slots):
+        slot_r[s] = np.float64(slot_t[s] - t_minus) / np.float64(length) if length > 0 else 1.0
+    plan[:] = 0
+    _count_events(xs, ys, ds, slots, copies, slot_r, splat, half, height, width, plan[0], plan[1])
+    for v in range(2):
+        for s in range(n_slots):
+            plan[2 + v, s + 1] = plan[2 + v, s] + plan[v, s]
+    start_l = min(plan[2, n_slots], left_t.shape[0]) if keep_total else 0
+    start_r = min(plan[3, n_slots], right_t.shape[0]) if keep_total else 0
+    _slot_cuts(left_t, start_l, slot_t, plan[4])
+    _slot_cuts(right_t, start_r, slot_t, plan[5])
+    for s in range(n_slots):
+        plan[6, s] = plan[4, s] - start_l + plan[2, s]
+        plan[7, s] = plan[5, s] - start_r + plan[3, s]
+    return start_l, start_r
+
+
+@kernel
+def _merge_pass(control, n_units, chunk, fake, xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height,
+                width, pol, l_x, l_y, l_t, l_p, l_start, l_lo, l_hi, l_cuts, l_off, l_blocks, l_counts, lo_x, lo_y,
+                lo_t, lo_p, r_x, r_y, r_t, r_p, r_start, r_lo, r_hi, r_cuts, r_off, r_blocks, r_counts, ro_x, ro_y,
+                ro_t, ro_p, decreases):
+    """(Part of) the merge of both streams as a shared pass (``_share``). With ``fake``, units 0 / 1 write the left
+    / right fictitious events; the other units copy ``chunk`` real events each of ``[l_lo, l_hi)`` (left, first)
+    and ``[r_lo, r_hi)`` (right). Every unit writes its own output range and depends on nothing another unit
+    writes, so the result does not depend on which thread ran it. ``decreases[v]`` counts time decreases.
+    Returns the number of units this thread did."""
+    n_fake = 2 if fake else 0
+    n_left = (l_hi - l_lo + chunk - 1) // chunk
+    done = 0
+    while True:
+        u = claim(control, n_units)
+        if u < 0:
+            break
+        if u < n_fake:
+            if u == 0:
+                _write_view(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height, width, pol, False,
+                            l_blocks, l_counts, lo_x, lo_y, lo_t, lo_p)
+            else:
+                _write_view(xs, ys, ds, slots, copies, slot_r, slot_t, splat, half, height, width, pol, True,
+                            r_blocks, r_counts, ro_x, ro_y, ro_t, ro_p)
+        elif u - n_fake < n_left:
+            lo = l_lo + (u - n_fake) * chunk
+            n = _copy_real(l_x, l_y, l_t, l_p, l_start, l_cuts, l_off, lo, min(lo + chunk, l_hi),
+                           lo_x, lo_y, lo_t, lo_p)
+            if n:
+                fetch_add(decreases, 0, n)
+        else:
+            lo = r_lo + (u - n_fake - n_left) * chunk
+            n = _copy_real(r_x, r_y, r_t, r_p, r_start, r_cuts, r_off, lo, min(lo + chunk, r_hi),
+                           ro_x, ro_y, ro_t, ro_p)
+            if n:
+                fetch_add(decreases, 1, n)
+        finished(control)
+        done += 1
+    return done
 
 
 # ---------------------------------------------------------------------------------------------- API
@@ -343,59 +429,106 @@ def _unpack_hints(hints, t_z):
     return disparity, (None if t_z is None else int(t_z))
 
 
+_PARALLEL_MIN_EVENTS = 200_000  # below this the merge is too short for a second thread to pay off
+_CHUNK = 65_536  # real events per work unit of the merge (~50 µs): fine enough to balance two threads
+_FIELDS = (np.uint16, np.uint16, np.int64, np.int8)
+_NO_HINTS = (np.empty(0, np.int32), np.empty(0, np.int32), np.empty(0, np.float32), np.empty(0, np.int64),
+             np.empty(0, np.int32), np.empty(0, np.float64), np.empty(0, np.int64), 0, 0, 1, 1,
+             np.empty((0, 1, 1), np.int8))  # typed like the real hint arguments (one compiled signature)
 
 
-_PARALLEL_MIN_EVENTS = 200_000
-_MERGE_THREAD: concurrent.futures.ThreadPoolExecutor | None = None
-_MERGE_THREAD_LOCK = threading.Lock()
+def _output(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Uninitialised x, y, t, p arrays for ``n`` merged events (one recycled buffer)."""
+    return OUTPUT_POOL.fields(n, _FIELDS)
 
 
-def _merge_thread() -> concurrent.futures.ThreadPoolExecutor | None:
-    """The helper thread of ``parallel_merge`` (created on first use; None on a single-core machine)."""
-    global _MERGE_THREAD
-    if (os.cpu_count() or 1) < 2:
-        return None
-    with _MERGE_THREAD_LOCK:
-        if _MERGE_THREAD is None:
-            _MERGE_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="bth-merge")
-    return _MERGE_THREAD
+def _unsorted_error(real: Events, start: int, side: str) -> BTHError:
+    t = real.t[start:]
+    first = start + 1 + int(np.flatnonzero(t[1:] < t[:-1])[0])
+    return BTHError(f"the {side} event stream is not time-sorted (time decreases at index {first}: "
+                    f"{int(real.t[first - 1])} ns -> {int(real.t[first])} ns); BTH needs sorted input")
 
 
-def _merge_stream(real: Events, fake, slot_t, slot_off, drop: int, side: str) -> Events:
-    """Merge the slot-sorted fictitious events into ``real[drop:]``: each slot's block goes after every real event
-    with ``t <= τ`` (the official code inserts one position too early, spec §8.4).
+class _Merge:
+    """The merge of the fictitious events into both streams, by design one O(N + M) pass per stream with no
+    intermediate arrays: block ``s`` goes after the real events with ``t <= τ_s`` (the cuts), so once the per-slot
+    counts are known every block's final position is too; the fictitious events are written straight into the
+    outputs and every real event is copied once, shifted by the blocks before it (:func:`_layout`,
+    :func:`_merge_pass`).
 
-    One O(N + M) pass of 2B + 1 contiguous block copies per field: the timestamps in a numba kernel that also
-    checks the sortedness on the way (no extra pass over the stream), x/y/p as numpy slice copies (memcpy).
+    On two threads (``share``), real segment 0 — the real events up to the first slot time, about half of them in
+    repeated mode — is copied first (pass A): it lands at the start of the outputs whatever the hints are, so with
+    ``count_mode="add"`` the helper thread starts on it as soon as the slot times are known, into outputs sized
+    for the most fictitious events the hints can give, while the calling thread tests the occlusions and draws
+    the random numbers. :meth:`finish` then runs the fictitious blocks and the remaining real events (pass B).
     """
-    fx, fy, ft, fp = fake
-    start = min(int(drop), len(real))
-    n_out = len(real) - start + ft.shape[0]
-    out_t = OUTPUT_POOL.array(n_out, np.int64)
-    cuts = np.empty(slot_t.shape[0], dtype=np.int64)
-    if _merge_times(real.t, start, ft, slot_t, slot_off, out_t, cuts):
-        first = start + 1 + int(np.flatnonzero(real.t[start + 1:] < real.t[start:-1])[0])
-        raise BTHError(f"the {side} event stream is not time-sorted (time decreases at index {first}: "
-                       f"{int(real.t[first - 1])} ns -> {int(real.t[first])} ns); BTH needs sorted input")
-    outs = (OUTPUT_POOL.array(n_out, np.uint16), OUTPUT_POOL.array(n_out, np.uint16), OUTPUT_POOL.array(n_out, np.int8))
-    reals = (real.x, real.y, real.p)
-    fakes = (fx, fy, fp)
-    src = start
-    dst = 0
-    for s in range(slot_t.shape[0]):
-        a, b = int(slot_off[s]), int(slot_off[s + 1])
-        cut = int(cuts[s])
-        m = cut - src
-        for out, arr in zip(outs, reals):
-            out[dst:dst + m] = arr[src:cut]
-        dst += m
-        src = cut
-        for out, arr in zip(outs, fakes):
-            out[dst:dst + b - a] = arr[a:b]
-        dst += b - a
-    for out, arr in zip(outs, reals):
-        out[dst:] = arr[src:]
-    return Events(x=outs[0], y=outs[1], t=out_t, p=outs[2])
+
+    def __init__(self, left: Events, right: Events, times: np.ndarray, keep_total: bool, max_fake: int,
+                 share: bool):
+        self.left, self.right, self.times = left, right, times
+        self.keep_total, self.share = keep_total, share
+        self.decreases = np.zeros(2, dtype=np.int64)
+        # the early pass needs outputs allocated before the counts: only while that bound stays modest
+        self.early = share and not keep_total and max_fake <= min(len(left), len(right))
+        if not self.early:
+            return
+        self.outs = (_output(len(left) + max_fake), _output(len(right) + max_fake))
+        head_l = int(np.searchsorted(left.t, times[0], side="right"))  # = the first cut (sorted input)
+        head_r = int(np.searchsorted(right.t, times[0], side="right"))
+        self.heads = (head_l, head_r)
+        self.units_a = -(-head_l // _CHUNK) + -(-head_r // _CHUNK)
+        self.control_a = _share.new_control()
+        zeros = np.zeros(times.shape[0] + 1, dtype=np.int64)  # segment 0 is shifted by no block
+        self.args_a = (self.control_a, self.units_a, _CHUNK, False, *_NO_HINTS,
+                       left.x, left.y, left.t, left.p, 0, 0, head_l, zeros, zeros, zeros, zeros, *self.outs[0],
+                       right.x, right.y, right.t, right.p, 0, 0, head_r, zeros, zeros, zeros, zeros, *self.outs[1],
+                       self.decreases)
+        self.job_a = _share.post(_merge_pass, self.args_a)
+
+    def abandon(self) -> None:
+        """No fictitious event after all: stop pass A (the helper may finish the unit it is on)."""
+        if self.early:
+            self.control_a[0] = self.units_a  # whoever claims next finds nothing left
+
+    def finish(self, xs, ys, ds, slots, copies, pol, t_minus: int, length: int, splat: int, half: int,
+               height: int, width: int) -> tuple[Events, Events]:
+        left, right, times = self.left, self.right, self.times
+        n_slots = times.shape[0]
+        slot_r = np.empty(n_slots, dtype=np.float64)
+        plan = np.empty((8, n_slots + 1), dtype=np.int64)
+        start_l, start_r = _layout(xs, ys, ds, slots, copies, times, t_minus, length, splat, half, height, width,
+                                   self.keep_total, left.t, right.t, slot_r, plan)
+        count_l, count_r, off_l, off_r, cuts_l, cuts_r, blocks_l, blocks_r = plan
+        n_l = len(left) - start_l + int(off_l[n_slots])
+        n_r = len(right) - start_r + int(off_r[n_slots])
+        if self.early:
+            out_l, out_r = self.outs
+            lo_l, lo_r = self.heads  # segment 0 is pass A's
+        else:
+            out_l, out_r = _output(n_l), _output(n_r)
+            lo_l, lo_r = start_l, start_r
+        n_units = 2 + -(-(len(left) - lo_l) // _CHUNK) + -(-(len(right) - lo_r) // _CHUNK)
+        control = _share.new_control()
+        args = (control, n_units, _CHUNK, True, xs, ys, ds, slots, copies, slot_r, times, splat, half, height,
+                width, pol, left.x, left.y, left.t, left.p, start_l, lo_l, len(left), cuts_l, off_l, blocks_l,
+                count_l, *out_l, right.x, right.y, right.t, right.p, start_r, lo_r, len(right), cuts_r, off_r,
+                blocks_r, count_r, *out_r, self.decreases)
+        if self.share:
+            job = _share.post(_merge_pass, args)  # the helper moves on to it after pass A
+            if self.early:
+                _share.join(self.job_a, _merge_pass, self.args_a, self.control_a, self.units_a)
+            _share.join(job, _merge_pass, args, control, n_units)
+        else:
+            _merge_pass(*args)
+        if self.decreases[0]:
+            raise _unsorted_error(left, start_l, "left")
+        if self.decreases[1]:
+            raise _unsorted_error(right, start_r, "right")
+        if self.early:
+            out_l = [a[:n_l] for a in out_l]
+            out_r = [a[:n_r] for a in out_r]
+        return (Events(x=out_l[0], y=out_l[1], t=out_l[2], p=out_l[3]),
+                Events(x=out_r[0], y=out_r[1], t=out_r[2], p=out_r[3]))
 
 
 def bth(left: Events, right: Events, hints, *, t_z: int | None = None, config: BTHConfig | None = None,
@@ -421,68 +554,56 @@ def bth(left: Events, right: Events, hints, *, t_z: int | None = None, config: B
         raise BTHError(f"hint map {width}x{height} exceeds the uint16 event coordinate range")
 
     xs, ys, ds = hint_points(disparity)
-    if config.mask_occlusions and xs.shape[0]:
+    if xs.shape[0] == 0:  # nothing to hallucinate: the inputs are returned as they are (batches are immutable)
+        return left, right
+    # the slot times need only the streams, and with them the merge can start (see _Merge)
+    try:
+        if config.mode == "repeated":
+            times, t_minus, t_plus = _repeated_times(config, t_z, left, right)
+        else:
+            tau, t_minus, t_plus = _single_time(config, t_z, left, right)
+            times = np.array([tau], dtype=np.int64)
+        timing_error = None
+    except BTHError as exc:  # raised below unless every hint turns out occluded (then the inputs come back)
+        timing_error = exc
+    rank = None
+    merge = None
+    if timing_error is None:
+        # counting sort by slot requires slot times in increasing order: relabel slots by time rank if needed
+        if times.shape[0] > 1 and np.any(times[1:] < times[:-1]):
+            order = np.argsort(times, kind="stable")
+            rank = np.empty_like(order)
+            rank[order] = np.arange(order.shape[0])
+            times = times[order]
+        max_fake = xs.shape[0] * (config.copies_max or config.copies) * config.patch_size ** 2
+        share = config.parallel_merge and len(left) + len(right) >= _PARALLEL_MIN_EVENTS
+        merge = _Merge(left, right, times, config.count_mode == "keep_total", max_fake, share)
+
+    if config.mask_occlusions:
         keep = visible_hints(xs, ys, ds, height, width)
         if not keep.all():
             xs, ys, ds = xs[keep], ys[keep], ds[keep]
     n_pts = xs.shape[0]
-    if n_pts == 0:  # nothing to hallucinate: the inputs are returned as they are (batches are immutable)
+    if n_pts == 0:
+        if merge is not None:
+            merge.abandon()
         return left, right
+    if timing_error is not None:
+        raise timing_error
 
     if config.mode == "repeated":
-        times, t_minus, t_plus = _repeated_times(config, t_z, left, right)
         slots = rng.integers(0, config.num_slots, size=n_pts, dtype=np.int64)
+        if rank is not None:
+            slots = rank[slots]
     else:
-        tau, t_minus, t_plus = _single_time(config, t_z, left, right)
-        times = np.array([tau], dtype=np.int64)
         slots = np.zeros(n_pts, dtype=np.int64)
-    # counting sort by slot requires slot times in increasing order: relabel slots by time rank if needed
-    if times.shape[0] > 1 and np.any(times[1:] < times[:-1]):
-        order = np.argsort(times, kind="stable")
-        rank = np.empty_like(order)
-        rank[order] = np.arange(order.shape[0])
-        times = times[order]
-        slots = rank[slots]
-    length = t_plus - t_minus
-    slot_r = ((times - t_minus) / length) if length > 0 else np.ones(times.shape[0])
-    slot_r = np.ascontiguousarray(slot_r, dtype=np.float64)
-
     if config.copies_max:
         copies = rng.integers(config.copies, config.copies_max + 1, size=n_pts, dtype=np.int32)
-        max_copies = config.copies_max
     else:
         copies = np.full(n_pts, config.copies, dtype=np.int32)
-        max_copies = config.copies
+    max_copies = config.copies_max or config.copies
     area = config.patch_size * config.patch_size
     pol_shape = (n_pts, 1 if config.uniform_polarities else max(max_copies, 1), 1 if config.uniform_patch else area)
     pol = rng.integers(0, 2, size=pol_shape, dtype=np.int8)
-
-    splat = _SPLAT[config.splatting]
-    half = (config.patch_size - 1) // 2
-    n_slots = times.shape[0]
-    count_l = np.zeros(n_slots, dtype=np.int64)
-    count_r = np.zeros(n_slots, dtype=np.int64)
-    _count_events(xs, ys, ds, slots, copies, slot_r, splat, half, height, width, count_l, count_r)
-    off_l = np.zeros(n_slots + 1, dtype=np.int64)
-    off_r = np.zeros(n_slots + 1, dtype=np.int64)
-    np.cumsum(count_l, out=off_l[1:])
-    np.cumsum(count_r, out=off_r[1:])
-    m_l, m_r = int(off_l[-1]), int(off_r[-1])
-    fake_l = (np.empty(m_l, np.uint16), np.empty(m_l, np.uint16), np.empty(m_l, np.int64), np.empty(m_l, np.int8))
-    fake_r = (np.empty(m_r, np.uint16), np.empty(m_r, np.uint16), np.empty(m_r, np.int64), np.empty(m_r, np.int8))
-    if m_l:
-        _write_events(xs, ys, ds, slots, copies, slot_r, times, splat, half, height, width, pol,
-                      off_l[:-1].copy(), off_r[:-1].copy(), *fake_l, *fake_r)
-
-    keep_total = config.count_mode == "keep_total"
-    drop_l, drop_r = (m_l, m_r) if keep_total else (0, 0)
-    helper = _merge_thread() if config.parallel_merge and len(left) + len(right) >= _PARALLEL_MIN_EVENTS else None
-    if helper is not None:
-        # the merges are memory-bound and independent: the right one runs on a second core (nogil kernel)
-        future = helper.submit(_merge_stream, right, fake_r, times, off_r, drop_r, "right")
-        out_left = _merge_stream(left, fake_l, times, off_l, drop_l, "left")
-        out_right = future.result()
-    else:
-        out_left = _merge_stream(left, fake_l, times, off_l, drop_l, "left")
-        out_right = _merge_stream(right, fake_r, times, off_r, drop_r, "right")
-    return out_left, out_right
+    return merge.finish(xs, ys, ds, slots, copies, pol, t_minus, t_plus - t_minus, _SPLAT[config.splatting],
+                        (config.patch_size - 1) // 2, height, width)

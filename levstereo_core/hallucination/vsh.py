@@ -26,6 +26,15 @@ we use. In the occluded+splatting branch the official code reads ``x − ceil(D)
 we use the in-image neighbour only. The official right update for occluded points, ``(0·r + 1·R)(1−f) + R·f``, is
 ``R`` up to rounding; we leave ``R`` exactly unchanged. Random values come from the passed Generator (the
 official code uses the unseeded numba RNG).
+
+Speed: two passes over the stacks, both memory-bound and shared with a helper thread when a core is free
+(``_share``; on a busy machine the calling thread does everything, bit-identically). The min/max pass (fused
+with the copies unless ``inplace``) runs in 256 KiB units over the int32 bit patterns, and starts on the helper
+while the calling thread extracts the hints, tests their occlusion and draws the random values. The sweep takes
+one channel per unit — channels never interact and within a channel the hints keep the official order, so any
+split gives the official bits — with an unrolled path for the default interior 3×3 patch and prefetches a few
+hints ahead; it is posted gated (``_share.new_control(gated=True)``) so the helper moves on to it without going
+back to sleep. ``FusionPipeline`` hallucinates in place (it owns the freshly built stacks): no copies.
 """
 from __future__ import annotations
 
@@ -35,11 +44,18 @@ import numpy as np
 
 from levstereo_core.config import ConfigError, param
 from levstereo_core.geometry import HintMap, hint_points
+from levstereo_core.hallucination import _share
 from levstereo_core.hallucination._pool import OUTPUT_POOL
+from levstereo_core.hallucination._intrinsics import prefetch
+from levstereo_core.hallucination._share import claim, finished, open_gate, wait_open
 from levstereo_core.jit import kernel, kernel_with
 from levstereo_core.occlusion import visible_hints
 
 __all__ = ["VSHConfig", "VSHError", "vsh", "value_range"]
+
+
+_RANGE_CHUNK = 1 << 16  # float32 values per unit of the min/max pass (256 KiB): balances two threads
+_NO_KEYS = np.zeros(1, dtype=np.int32)
 
 
 class VSHError(ValueError):
@@ -76,32 +92,57 @@ class VSHConfig:
 
 # ---------------------------------------------------------------------------------------------- range
 # Min/max over float32 values via a monotone int32 key (k = b ^ ((b >> 31) & 0x7fffffff) orders the bit
-# patterns like the floats): integer min/max reductions vectorise, float ones do not in numba, so the fused
-# copy + range pass runs at memcpy speed.
+# patterns like the floats): integer min/max reductions vectorise, float ones do not in numba. Every step is cast
+# back to int32 (numba widens int32 arithmetic to int64, which halves the vector lanes: measured 17 vs 28 GB/s),
+# so the pass runs at the memory bandwidth.
 @kernel
-def _copy_minmax_keys(src, dst):
-    """dst[:] = src[:] on int32 views of float32 data; returns the (min, max) keys of src (one pass)."""
+def _minmax_keys(src, lo_index, hi_index, dst, copy):
+    """The (min, max) keys of ``src[lo_index:hi_index]`` (int32 view of float32 data); with ``copy`` it is also
+    copied into ``dst`` on the way (one pass)."""
     lo = np.int32(0x7FFFFFFF)
     hi = np.int32(-0x80000000)
-    for i in range(src.shape[0]):
-        b = src[i]
-        dst[i] = b
-        k = b ^ ((b >> np.int32(31)) & np.int32(0x7FFFFFFF))
-        lo = min(lo, k)
-        hi = max(hi, k)
+    a = src[lo_index:hi_index]
+    if copy:
+        out = dst[lo_index:hi_index]
+        for i in range(a.shape[0]):
+            b = a[i]
+            out[i] = b
+            k = np.int32(b ^ (np.int32(b >> 31) & np.int32(0x7FFFFFFF)))
+            lo = min(lo, k)
+            hi = max(hi, k)
+    else:
+        for i in range(a.shape[0]):
+            b = a[i]
+            k = np.int32(b ^ (np.int32(b >> 31) & np.int32(0x7FFFFFFF)))
+            lo = min(lo, k)
+            hi = max(hi, k)
     return lo, hi
 
 
 @kernel
-def _minmax_keys(src):
-    lo = np.int32(0x7FFFFFFF)
-    hi = np.int32(-0x80000000)
-    for i in range(src.shape[0]):
-        b = src[i]
-        k = b ^ ((b >> np.int32(31)) & np.int32(0x7FFFFFFF))
-        lo = min(lo, k)
-        hi = max(hi, k)
-    return lo, hi
+def _range_pass(control, n_units, src_l, src_r, dst_l, dst_r, copy, lo_keys, hi_keys):
+    """Shared pass (``_share``) over both stacks (flat int32 views): units ``u < n_units // 2`` are chunks of the
+    left stack, the others of the right one; unit ``u`` stores its (min, max) keys at ``u`` (and copies its chunk
+    with ``copy``). Returns the number of units this thread did."""
+    per_stack = n_units // 2
+    n = src_l.shape[0]
+    done = 0
+    while True:
+        u = claim(control, n_units)
+        if u < 0:
+            break
+        k = u % per_stack
+        a = n * k // per_stack
+        b = n * (k + 1) // per_stack
+        if u < per_stack:
+            lo, hi = _minmax_keys(src_l, a, b, dst_l, copy)
+        else:
+            lo, hi = _minmax_keys(src_r, a, b, dst_r, copy)
+        lo_keys[u] = lo
+        hi_keys[u] = hi
+        finished(control)
+        done += 1
+    return done
 
 
 def _key_to_float(key) -> float:
@@ -220,21 +261,137 @@ def _blend_hint(left, right, i, j, x, y, dval, occ, values, per_pixel, alpha, sp
                 left[j, ly, lx] = match * alpha + left[j, ly, lx] * beta
 
 
-@kernel
-def _vsh_scan(left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
-    """Blend all hints into ``left``/``right`` (C, H, W) float32 in place; ``values`` (n, C, 1 or P²) float64.
+@kernel_with(inline="always")
+def _blend_interior_3x3(L, R, p_left, p_right, occ, ra, alpha, beta, f, g, width):
+    """The default case of :func:`_blend_hint`, unrolled: a 3×3 patch fully inside the image whose splatted match
+    columns ``x − floor(D) + dx`` and ``x − ceil(D) + dx = x − floor(D) + dx − 1`` are inside too (fractional D),
+    one value per patch (``ra = r·α``). ``L``/``R`` are flat channel planes; ``p_left`` / ``p_right`` index the
+    top-left patch pixel and the right column ``x − ceil(D) − 1`` of the top row.
 
-    The official order: hints in the given (row-major) order, then channels (a channel-major sweep gives the
-    same bits — channels never interact — but measured slower).
+    The same float64 operations on the same values in the same order per pixel as the general loop, so the same
+    bits: of a row's four right pixels, ``q`` takes the ceil-column (f) write of the first patch column, ``q + 1``
+    and ``q + 2`` the floor-column (g) write of one patch column then the f write of the next, ``q + 3`` the g write
+    of the last (no other write of this hint touches them in between).
     """
-    per_pixel = values.shape[2] > 1
+    for row in range(3):
+        p = p_left + row * width
+        q = p_right + row * width
+        o0 = np.float64(R[q])
+        o1 = np.float64(R[q + 1])
+        o2 = np.float64(R[q + 2])
+        o3 = np.float64(R[q + 3])
+        if occ:  # right unchanged, the left takes the splatted right content at its match
+            L[p] = (o1 * g + o0 * f) * alpha + L[p] * beta
+            L[p + 1] = (o2 * g + o1 * f) * alpha + L[p + 1] * beta
+            L[p + 2] = (o3 * g + o2 * f) * alpha + L[p + 2] * beta
+        else:
+            L[p] = ra + L[p] * beta
+            L[p + 1] = ra + L[p + 1] * beta
+            L[p + 2] = ra + L[p + 2] * beta
+            t1 = np.float64(np.float32((ra + o1 * beta) * g + o1 * f))
+            t2 = np.float64(np.float32((ra + o2 * beta) * g + o2 * f))
+            R[q] = (ra + o0 * beta) * f + o0 * g
+            R[q + 1] = (ra + t1 * beta) * f + t1 * g
+            R[q + 2] = (ra + t2 * beta) * f + t2 * g
+            R[q + 3] = (ra + o3 * beta) * g + o3 * f
+
+
+@kernel
+def _key_float(key):
+    """The float32 value (as float64) whose monotone int32 key is ``key``."""
+    bits = np.empty(1, dtype=np.int32)
+    bits[0] = np.int32(key ^ (np.int32(key >> 31) & np.int32(0x7FFFFFFF)))
+    return np.float64(bits.view(np.float32)[0])
+
+
+@kernel
+def _prepare_sweep(lo_keys, hi_keys, per_stack, s_lo, s_hi, values, xs, ys, ds, height, width, unrolled, plan,
+                   frac, control):
+    """Between the range pass and the sweep, in one call: the value range — from the units' keys when
+    ``per_stack > 0`` (Python's ``min``/``max`` of the two views' floats, as :func:`value_range`'s callers), else the
+    given ``s_lo``/``s_hi`` —, the random values scaled in place to ``u·(S+ − S−) + S−`` (the same two float64
+    operations as numpy's), and per hint what the sweep of every channel needs: ``plan[i] = (p_left, p_right)``
+    offsets in a channel plane for the unrolled 3×3 path, −1 where the general path applies, and ``frac[i]`` =
+    D − floor(D); then opens the sweep's gate (``control``). Returns (S−, S+)."""
+    if per_stack > 0:
+        lo_a, lo_b = lo_keys[0], lo_keys[per_stack]
+        hi_a, hi_b = hi_keys[0], hi_keys[per_stack]
+        for u in range(1, per_stack):
+            lo_a = min(lo_a, lo_keys[u])
+            lo_b = min(lo_b, lo_keys[per_stack + u])
+            hi_a = max(hi_a, hi_keys[u])
+            hi_b = max(hi_b, hi_keys[per_stack + u])
+        a, b = _key_float(lo_a), _key_float(lo_b)
+        s_lo = b if b < a else a  # Python's min(a, b)
+        a, b = _key_float(hi_a), _key_float(hi_b)
+        s_hi = b if b > a else a  # Python's max(a, b)
+    span = s_hi - s_lo
+    flat = values.reshape(values.size)
+    for k in range(flat.shape[0]):
+        flat[k] = flat[k] * span + s_lo
     for i in range(xs.shape[0]):
         x = np.int64(xs[i])
         y = np.int64(ys[i])
         dval = np.float64(ds[i])
-        occ = occluded[i]
-        for j in range(left.shape[0]):
-            _blend_hint(left, right, i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half)
+        d0 = np.int64(np.floor(dval))
+        frac[i] = dval - d0
+        plan[i, 0] = -1
+        if (unrolled and np.int64(np.ceil(dval)) == d0 + 1 and y >= 1 and y <= height - 2 and x >= 1
+                and x <= width - 2 and x - 2 - d0 >= 0):
+            plan[i, 0] = (y - 1) * width + x - 1
+            plan[i, 1] = (y - 1) * width + x - 2 - d0
+        else:
+            plan[i, 1] = (y - 1) * width + max(x - d0 - 2, 0)  # for the prefetch only
+    open_gate(control)
+    return s_lo, s_hi
+
+
+_PREFETCH_AHEAD = 4  # hints: the patch rows of hint i + 4 are requested while hint i is blended
+
+
+@kernel
+def _scan_pass(control, n_units, left, right, xs, ys, ds, occluded, values, alpha, splatting, half, plan, frac):
+    """Blend all hints into ``left``/``right`` (C, H, W) float32 in place, as a shared pass (``_share``) whose unit
+    ``j`` is channel ``j``; ``values`` (n, C, 1 or P²) float64, ``plan``/``frac`` from :func:`_prepare_sweep`,
+    which opens the gate of the gated ``control``.
+
+    Channels never interact and within a channel the hints keep the official (row-major) order, so the result is
+    bit for bit the official hint-by-hint, channel-by-channel scan whichever thread sweeps which channel. The
+    sweep is bound by instructions and by cache misses about equally: the default 3×3 case takes an unrolled
+    path and the rows of a hint a few places ahead are prefetched. Returns the number of units this thread did.
+    """
+    channels, height, width = left.shape
+    plane = height * width
+    L = left.reshape(channels * plane)
+    R = right.reshape(channels * plane)
+    per_pixel = values.shape[2] > 1
+    beta = 1.0 - alpha
+    n = xs.shape[0]
+    done = 0
+    if not wait_open(control):
+        return done
+    while True:
+        j = claim(control, n_units)
+        if j < 0:
+            break
+        base = j * plane
+        for i in range(n):
+            if i + _PREFETCH_AHEAD < n:
+                k = i + _PREFETCH_AHEAD
+                p_left = plan[k, 0] if plan[k, 0] >= 0 else (np.int64(ys[k]) - 1) * width + np.int64(xs[k])
+                for row in range(3):
+                    prefetch(L, base + p_left + row * width)
+                    prefetch(R, base + plan[k, 1] + row * width)
+            if plan[i, 0] >= 0:
+                f = frac[i]
+                _blend_interior_3x3(L, R, base + plan[i, 0], base + plan[i, 1], occluded[i],
+                                    values[i, j, 0] * alpha, alpha, beta, f, 1.0 - f, width)
+            else:
+                _blend_hint(left, right, i, j, np.int64(xs[i]), np.int64(ys[i]), np.float64(ds[i]), occluded[i],
+                            values, per_pixel, alpha, splatting, half)
+        finished(control)
+        done += 1
+    return done
 
 
 # ---------------------------------------------------------------------------------------------- API
@@ -282,46 +439,73 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         return (out[0][0], out[1][0]) if squeeze else out
     need_minmax = not config.fixed_range and config.value_range == "minmax"
     fast = all(a.dtype == np.float32 and a.flags.c_contiguous for a in (left_in, right_in))
-    keys = None
     if inplace:
         if not fast:
             raise VSHError("inplace=True needs C-contiguous float32 stacks")
-        left, right = left_in, right_in
-        if need_minmax:
-            keys = [_minmax_keys(a.reshape(-1).view(np.int32)) for a in (left, right)]
-    elif fast:
+        if np.may_share_memory(left_in, right_in):
+            raise VSHError("inplace=True needs two separate stacks; left_stack and right_stack share memory")
+        left, right, copy = left_in, right_in, False
+    elif fast:  # copies into recycled buffers, fused with the min/max pass
         left = OUTPUT_POOL.array(left_in.shape, np.float32)
         right = OUTPUT_POOL.array(right_in.shape, np.float32)
-        if need_minmax:
-            # one fused pass per stack: copy and min/max (memory-bound; measured faster than a range pass
-            # followed by a copy interleaved with the blends)
-            keys = [_copy_minmax_keys(src.reshape(-1).view(np.int32), dst.reshape(-1).view(np.int32))
-                    for src, dst in ((left_in, left), (right_in, right))]
-        else:
-            np.copyto(left, left_in)
-            np.copyto(right, right_in)
+        copy = True
     else:
         left = np.ascontiguousarray(left_in, dtype=np.float32)
         right = np.ascontiguousarray(right_in, dtype=np.float32)
         if left is left_in or right is right_in:  # no conversion happened: still copy (never write the inputs)
             left, right = left.copy(), right.copy()
-    if keys is not None:
-        s_lo = min(_key_to_float(keys[0][0]), _key_to_float(keys[1][0]))
-        s_hi = max(_key_to_float(keys[0][1]), _key_to_float(keys[1][1]))
-    else:
-        s_lo, s_hi = value_range(left, right, config)
+        copy = False
+    # The min/max (and copy) pass over both stacks starts on the helper thread while this one extracts the
+    # hints; both threads then share what is left of it.
+    range_job = None
+    if need_minmax or copy:
+        per_stack = max(1, -(-left.size // _RANGE_CHUNK))
+        range_units = 2 * per_stack
+        range_control = _share.new_control()
+        lo_keys = np.empty(range_units, dtype=np.int32)
+        hi_keys = np.empty(range_units, dtype=np.int32)
+        src_l, src_r = (left_in, right_in) if copy else (left, right)
+        range_args = (range_control, range_units, src_l.reshape(-1).view(np.int32),
+                      src_r.reshape(-1).view(np.int32), left.reshape(-1).view(np.int32),
+                      right.reshape(-1).view(np.int32), copy, lo_keys, hi_keys)
+        range_job = _share.post(_range_pass, range_args)
+
     xs, ys, ds = hint_points(disparity)
     n_pts = xs.shape[0]
     if n_pts:
-        if config.mask_occlusions:
-            occluded = ~visible_hints(xs, ys, ds, height, width)
-        else:
-            occluded = np.zeros(n_pts, dtype=np.bool_)
+        # the sweep is posted now, gated: the helper goes on to it after the range pass and starts as soon as
+        # _prepare_sweep has written its inputs, without a wake-up in between
         area = config.patch_size * config.patch_size
-        shape = (n_pts, channels, 1 if config.uniform_patch else area)
-        values = rng.random(shape) * (s_hi - s_lo) + s_lo
-        _vsh_scan(left, right, xs, ys, ds, occluded, values, float(config.alpha), bool(config.splatting),
-                  (config.patch_size - 1) // 2)
+        values = np.empty((n_pts, channels, 1 if config.uniform_patch else area), dtype=np.float64)
+        occluded = np.zeros(n_pts, dtype=np.bool_)
+        plan = np.empty((n_pts, 2), dtype=np.int64)
+        frac = np.empty(n_pts, dtype=np.float64)
+        half = (config.patch_size - 1) // 2
+        scan_control = _share.new_control(gated=True)
+        scan_args = (scan_control, channels, left, right, xs, ys, ds, occluded, values, float(config.alpha),
+                     bool(config.splatting), half, plan, frac)
+        scan_job = _share.post(_scan_pass, scan_args)
+        try:
+            if config.mask_occlusions:
+                np.logical_not(visible_hints(xs, ys, ds, height, width), out=occluded)
+            rng.random(out=values)
+            if need_minmax or copy:
+                _share.join(range_job, _range_pass, range_args, range_control, range_units)
+            if need_minmax:
+                s_lo = s_hi = 0.0  # from the keys
+            else:
+                s_lo, s_hi = value_range(left, right, config)
+            unrolled = half == 1 and config.splatting and config.uniform_patch
+            _prepare_sweep(lo_keys if need_minmax else _NO_KEYS, hi_keys if need_minmax else _NO_KEYS,
+                           per_stack if need_minmax else 0, float(s_lo), float(s_hi), values, xs, ys, ds, height,
+                           width, unrolled, plan, frac, scan_control)
+        except BaseException:
+            scan_control[0] = channels  # nothing for the helper to do ...
+            scan_control[2] = 1  # ... and no reason to wait
+            raise
+        _share.join(scan_job, _scan_pass, scan_args, scan_control, channels)
+    elif need_minmax or copy:
+        _share.join(range_job, _range_pass, range_args, range_control, range_units)
     if squeeze:
         return left[0], right[0]
     return left, right
