@@ -63,14 +63,14 @@ def synthetic_window(
 
 
 def _cpu_ms(fn, repeat: int) -> float:
-    """Median CPU time of the calling thread (ms): unlike wall time, it leaves out waiting for a core,
-    which matters on a shared 2-core machine."""
+    """Median CPU time of the process (ms, all threads: some representations share their work with a helper
+    thread): unlike wall time, it leaves out waiting for a core, which matters on a shared 2-core machine."""
     fn()
     samples = []
     for _ in range(repeat):
-        t0 = time.thread_time()
+        t0 = time.process_time()
         fn()
-        samples.append(time.thread_time() - t0)
+        samples.append(time.process_time() - t0)
     return float(np.median(samples) * 1e3)
 
 
@@ -89,7 +89,7 @@ def run(quick: bool) -> list[BenchResult]:
         cpu = _cpu_ms(build, repeat)
         target = HISTOGRAM_TARGET_MS if name == "histogram" else TARGET_MS
         results.append(BenchResult(f"representation {name}", ms, "ms", target=target,
-                                   note=f"{WIDTH}x{HEIGHT}, {NUM_EVENTS // 1000}k events; thread CPU {cpu:.2f} ms"))
+                                   note=f"{WIDTH}x{HEIGHT}, {NUM_EVENTS // 1000}k events; process CPU {cpu:.2f} ms"))
     results.extend(_concentration_results(events, quick))
     return results
 
