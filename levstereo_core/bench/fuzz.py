@@ -706,18 +706,22 @@ def _edit_text(path, edit):
     path.write_bytes(text[:m.start()] + replacement.encode("utf-8", "surrogateescape") + text[m.end():])
 
 
+def _read_both_sides(sequence):
+    """Every per-camera read of a DSEC or M3ED sequence: events (window, count, rectified), camera model."""
+    for side in ("left", "right"):
+        r = sequence.event_stream(side).time_range_ns()
+        if r is not None:
+            sequence.rectify(side, sequence.events_in_window(side, r[0], r[1] + 1))
+            sequence.events_before(side, r[1], 100)
+        sequence.camera_model(side)
+
+
 def _read_dataset(kind, entry):
     if kind == "dsec":
         from levstereo_core.datasets.dsec import DsecSequence
 
         with DsecSequence(entry) as s:
-            for side in ("left", "right"):
-                stream = s.event_stream(side)
-                r = stream.time_range_ns()
-                if r is not None:
-                    s.rectify(side, s.events_in_window(side, r[0], r[1] + 1))
-                    s.events_before(side, r[1], 100)
-                s.camera_model(side)
+            _read_both_sides(s)
             for k in range(s.num_frames):
                 if s.has_ground_truth:
                     s.disparity(k)
@@ -731,13 +735,7 @@ def _read_dataset(kind, entry):
     from levstereo_core.datasets.m3ed import M3edSequence
 
     with M3edSequence(entry) as s:
-        for side in ("left", "right"):
-            stream = s.event_stream(side)
-            r = stream.time_range_ns()
-            if r is not None:
-                s.rectify(side, s.events_in_window(side, r[0], r[1] + 1))
-                s.events_before(side, r[1], 100)
-            s.camera_model(side)
+        _read_both_sides(s)
         for k in range(s.num_frames):
             if s.has_ground_truth:
                 s.disparity(k)
