@@ -194,3 +194,66 @@ def test_back_off_when_the_helper_gets_no_core(helper_on):
     assert [one_pass() for _ in range(9)] == [False] * 8 + [True]
     _share.set_enabled(True)  # resets the back-off
     assert one_pass()
+
+
+@numba.njit(nogil=True)
+def _gated_copy(control, n_units, src, dst):
+    done = 0
+    if not _share.wait_open(control):
+        return done
+    while True:
+        u = _share.claim(control, n_units)
+        if u < 0:
+            break
+        dst[u] = src[u] + 1
+        _share.finished(control)
+        done += 1
+    return done
+
+
+@numba.njit(nogil=True)
+def _fill_and_open(src, control):
+    for i in range(src.shape[0]):
+        src[i] = 3 * i
+    _share.open_gate(control)
+
+
+def test_a_gated_pass_waits_for_its_inputs(helper_on):
+    n = 50_000
+    src = np.zeros(n, np.int64)
+    dst = np.zeros(n, np.int64)
+    control = _share.new_control(gated=True)
+    job = _share.post(_gated_copy, (control, n, src, dst))  # posted before its input exists
+    time.sleep(0.001)  # the helper is at the gate, spinning
+    assert control[0] == 0
+    _fill_and_open(src, control)
+    _share.join(job, _gated_copy, (control, n, src, dst), control, n)
+    np.testing.assert_array_equal(dst, 3 * np.arange(n) + 1)
+    # a gate that stays closed: the waiting thread gives up (after ~2 ms) and does nothing
+    closed = _share.new_control(gated=True)
+    t0 = time.perf_counter()
+    assert _gated_copy(closed, 10, src, dst) == 0 and closed[0] == 0
+    assert time.perf_counter() - t0 < 5.0
+
+
+def test_pool_fields_share_one_buffer_and_are_never_reused_while_alive():
+    from levstereo_core.hallucination._pool import BufferPool
+
+    pool = BufferPool(max_buffers=4)
+    dtypes = (np.uint16, np.uint16, np.int64, np.int8)
+    x, y, t, p = pool.fields(300_000, dtypes)  # 3.9 MB: pooled
+    assert [a.dtype for a in (x, y, t, p)] == [np.dtype(d) for d in dtypes]
+    assert all(a.shape == (300_000,) and a.flags.c_contiguous and a.flags.aligned for a in (x, y, t, p))
+    assert t.base is x.base is p.base  # one buffer
+    spans = sorted((a.ctypes.data, a.ctypes.data + a.nbytes) for a in (x, y, t, p))
+    assert all(end <= start for (_, end), (start, _) in zip(spans, spans[1:]))  # disjoint
+    t[:] = 7
+    del x, y, p  # t alone keeps the buffer
+    x2, y2, t2, p2 = pool.fields(300_000, dtypes)
+    assert not np.shares_memory(t, t2) and (t == 7).all()
+    first = id(t.base)  # (an id, not a reference: a reference would keep the buffer in use)
+    del t
+    again = pool.fields(300_000, dtypes)  # the first buffer is free again: reused
+    assert id(again[2].base) == first
+    small = pool.fields(10, dtypes)  # small batches come from the heap
+    assert small[0].base is None

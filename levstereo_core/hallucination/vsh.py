@@ -261,41 +261,6 @@ def _blend_hint(left, right, i, j, x, y, dval, occ, values, per_pixel, alpha, sp
                 left[j, ly, lx] = match * alpha + left[j, ly, lx] * beta
 
 
-@kernel_with(inline="always")
-def _blend_interior_3x3(L, R, p_left, p_right, occ, ra, alpha, beta, f, g, width):
-    """The default case of :func:`_blend_hint`, unrolled: a 3×3 patch fully inside the image whose splatted match
-    columns ``x − floor(D) + dx`` and ``x − ceil(D) + dx = x − floor(D) + dx − 1`` are inside too (fractional D),
-    one value per patch (``ra = r·α``). ``L``/``R`` are flat channel planes; ``p_left`` / ``p_right`` index the
-    top-left patch pixel and the right column ``x − ceil(D) − 1`` of the top row.
-
-    The same float64 operations on the same values in the same order per pixel as the general loop, so the same
-    bits: of a row's four right pixels, ``q`` takes the ceil-column (f) write of the first patch column, ``q + 1``
-    and ``q + 2`` the floor-column (g) write of one patch column then the f write of the next, ``q + 3`` the g write
-    of the last (no other write of this hint touches them in between).
-    """
-    for row in range(3):
-        p = p_left + row * width
-        q = p_right + row * width
-        o0 = np.float64(R[q])
-        o1 = np.float64(R[q + 1])
-        o2 = np.float64(R[q + 2])
-        o3 = np.float64(R[q + 3])
-        if occ:  # right unchanged, the left takes the splatted right content at its match
-            L[p] = (o1 * g + o0 * f) * alpha + L[p] * beta
-            L[p + 1] = (o2 * g + o1 * f) * alpha + L[p + 1] * beta
-            L[p + 2] = (o3 * g + o2 * f) * alpha + L[p + 2] * beta
-        else:
-            L[p] = ra + L[p] * beta
-            L[p + 1] = ra + L[p + 1] * beta
-            L[p + 2] = ra + L[p + 2] * beta
-            t1 = np.float64(np.float32((ra + o1 * beta) * g + o1 * f))
-            t2 = np.float64(np.float32((ra + o2 * beta) * g + o2 * f))
-            R[q] = (ra + o0 * beta) * f + o0 * g
-            R[q + 1] = (ra + t1 * beta) * f + t1 * g
-            R[q + 2] = (ra + t2 * beta) * f + t2 * g
-            R[q + 3] = (ra + o3 * beta) * g + o3 * f
-
-
 @kernel
 def _key_float(key):
     """The float32 value (as float64) whose monotone int32 key is ``key``."""
@@ -305,14 +270,11 @@ def _key_float(key):
 
 
 @kernel
-def _prepare_sweep(lo_keys, hi_keys, per_stack, s_lo, s_hi, values, xs, ys, ds, height, width, unrolled, plan,
-                   frac, control):
+def _prepare_sweep(lo_keys, hi_keys, per_stack, s_lo, s_hi, values, control):
     """Between the range pass and the sweep, in one call: the value range — from the units' keys when
-    ``per_stack > 0`` (Python's ``min``/``max`` of the two views' floats, as :func:`value_range`'s callers), else the
-    given ``s_lo``/``s_hi`` —, the random values scaled in place to ``u·(S+ − S−) + S−`` (the same two float64
-    operations as numpy's), and per hint what the sweep of every channel needs: ``plan[i] = (p_left, p_right)``
-    offsets in a channel plane for the unrolled 3×3 path, −1 where the general path applies, and ``frac[i]`` =
-    D − floor(D); then opens the sweep's gate (``control``). Returns (S−, S+)."""
+    ``per_stack > 0`` (Python's ``min``/``max`` of the two views' floats), else the given ``s_lo``/``s_hi`` — and
+    the random values scaled in place to ``u·(S+ − S−) + S−`` (the same two float64 operations as numpy's); then
+    it opens the sweep's gate (``control``). Returns (S−, S+)."""
     if per_stack > 0:
         lo_a, lo_b = lo_keys[0], lo_keys[per_stack]
         hi_a, hi_b = hi_keys[0], hi_keys[per_stack]
@@ -329,19 +291,6 @@ def _prepare_sweep(lo_keys, hi_keys, per_stack, s_lo, s_hi, values, xs, ys, ds, 
     flat = values.reshape(values.size)
     for k in range(flat.shape[0]):
         flat[k] = flat[k] * span + s_lo
-    for i in range(xs.shape[0]):
-        x = np.int64(xs[i])
-        y = np.int64(ys[i])
-        dval = np.float64(ds[i])
-        d0 = np.int64(np.floor(dval))
-        frac[i] = dval - d0
-        plan[i, 0] = -1
-        if (unrolled and np.int64(np.ceil(dval)) == d0 + 1 and y >= 1 and y <= height - 2 and x >= 1
-                and x <= width - 2 and x - 2 - d0 >= 0):
-            plan[i, 0] = (y - 1) * width + x - 1
-            plan[i, 1] = (y - 1) * width + x - 2 - d0
-        else:
-            plan[i, 1] = (y - 1) * width + max(x - d0 - 2, 0)  # for the prefetch only
     open_gate(control)
     return s_lo, s_hi
 
@@ -350,21 +299,29 @@ _PREFETCH_AHEAD = 4  # hints: the patch rows of hint i + 4 are requested while h
 
 
 @kernel
-def _scan_pass(control, n_units, left, right, xs, ys, ds, occluded, values, alpha, splatting, half, plan, frac):
+def _scan_pass(control, n_units, left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
     """Blend all hints into ``left``/``right`` (C, H, W) float32 in place, as a shared pass (``_share``) whose unit
-    ``j`` is channel ``j``; ``values`` (n, C, 1 or P²) float64, ``plan``/``frac`` from :func:`_prepare_sweep`,
-    which opens the gate of the gated ``control``.
+    ``j`` is channel ``j``; ``values`` (n, C, 1 or P²) float64, scaled by :func:`_prepare_sweep`, which opens the
+    gate of the gated ``control``. Returns the number of units this thread did.
 
     Channels never interact and within a channel the hints keep the official (row-major) order, so the result is
     bit for bit the official hint-by-hint, channel-by-channel scan whichever thread sweeps which channel. The
-    sweep is bound by instructions and by cache misses about equally: the default 3×3 case takes an unrolled
-    path and the rows of a hint a few places ahead are prefetched. Returns the number of units this thread did.
+    sweep is bound by instructions and by cache misses about equally, so the rows of a hint a few places ahead
+    are prefetched, and the default case — a 3×3 patch with one value, fully inside the image, whose splatted
+    columns ``x − floor(D) + dx`` and ``x − ceil(D) + dx = x − floor(D) + dx − 1`` (fractional D) are inside too —
+    is written out here (measured 1.3× the speed of the general loop; as an inlined function it lost most of
+    that). It performs the general loop's float64 operations on the same values in the same order per pixel, so
+    it gives the same bits: of a patch row's four right pixels ``q … q + 3`` (from column ``x − ceil(D) − 1``),
+    ``q`` takes the ceil-column (f) write of the first patch column, ``q + 1`` and ``q + 2`` the floor-column (g)
+    write of one patch column then the f write of the next, ``q + 3`` the g write of the last, and no other write
+    of the hint touches them in between.
     """
     channels, height, width = left.shape
     plane = height * width
     L = left.reshape(channels * plane)
     R = right.reshape(channels * plane)
     per_pixel = values.shape[2] > 1
+    unrolled = half == 1 and splatting and not per_pixel
     beta = 1.0 - alpha
     n = xs.shape[0]
     done = 0
@@ -378,17 +335,54 @@ def _scan_pass(control, n_units, left, right, xs, ys, ds, occluded, values, alph
         for i in range(n):
             if i + _PREFETCH_AHEAD < n:
                 k = i + _PREFETCH_AHEAD
-                p_left = plan[k, 0] if plan[k, 0] >= 0 else (np.int64(ys[k]) - 1) * width + np.int64(xs[k])
-                for row in range(3):
-                    prefetch(L, base + p_left + row * width)
-                    prefetch(R, base + plan[k, 1] + row * width)
-            if plan[i, 0] >= 0:
-                f = frac[i]
-                _blend_interior_3x3(L, R, base + plan[i, 0], base + plan[i, 1], occluded[i],
-                                    values[i, j, 0] * alpha, alpha, beta, f, 1.0 - f, width)
-            else:
-                _blend_hint(left, right, i, j, np.int64(xs[i]), np.int64(ys[i]), np.float64(ds[i]), occluded[i],
-                            values, per_pixel, alpha, splatting, half)
+                yk = np.int64(ys[k])
+                xk = np.int64(xs[k])
+                xr = xk - np.int64(ds[k]) - 1
+                for ly in range(max(yk - 1, 0), min(yk + 1, height - 1) + 1):
+                    prefetch(L, base + ly * width + xk)
+                    if xr >= 0:
+                        prefetch(R, base + ly * width + xr)
+            x = np.int64(xs[i])
+            y = np.int64(ys[i])
+            dval = np.float64(ds[i])
+            occ = occluded[i]
+            if unrolled:
+                d0 = np.int64(np.floor(dval))
+                if (np.int64(np.ceil(dval)) == d0 + 1 and y >= 1 and y <= height - 2 and x >= 1
+                        and x <= width - 2 and x - 2 - d0 >= 0):
+                    f = dval - d0
+                    g = 1.0 - f
+                    if occ:  # right unchanged, the left takes the splatted right content at its match
+                        for ly in range(y - 1, y + 2):
+                            p = base + ly * width + x - 1
+                            q = base + ly * width + x - 2 - d0
+                            o0 = np.float64(R[q])
+                            o1 = np.float64(R[q + 1])
+                            o2 = np.float64(R[q + 2])
+                            o3 = np.float64(R[q + 3])
+                            L[p] = (o1 * g + o0 * f) * alpha + L[p] * beta
+                            L[p + 1] = (o2 * g + o1 * f) * alpha + L[p + 1] * beta
+                            L[p + 2] = (o3 * g + o2 * f) * alpha + L[p + 2] * beta
+                    else:
+                        ra = values[i, j, 0] * alpha
+                        for ly in range(y - 1, y + 2):
+                            p = base + ly * width + x - 1
+                            q = base + ly * width + x - 2 - d0
+                            L[p] = ra + L[p] * beta
+                            L[p + 1] = ra + L[p + 1] * beta
+                            L[p + 2] = ra + L[p + 2] * beta
+                            o0 = np.float64(R[q])
+                            o1 = np.float64(R[q + 1])
+                            o2 = np.float64(R[q + 2])
+                            o3 = np.float64(R[q + 3])
+                            t1 = np.float64(np.float32((ra + o1 * beta) * g + o1 * f))
+                            t2 = np.float64(np.float32((ra + o2 * beta) * g + o2 * f))
+                            R[q] = (ra + o0 * beta) * f + o0 * g
+                            R[q + 1] = (ra + t1 * beta) * f + t1 * g
+                            R[q + 2] = (ra + t2 * beta) * f + t2 * g
+                            R[q + 3] = (ra + o3 * beta) * g + o3 * f
+                    continue
+            _blend_hint(left, right, i, j, x, y, dval, occ, values, per_pixel, alpha, splatting, half)
         finished(control)
         done += 1
     return done
@@ -478,12 +472,9 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         area = config.patch_size * config.patch_size
         values = np.empty((n_pts, channels, 1 if config.uniform_patch else area), dtype=np.float64)
         occluded = np.zeros(n_pts, dtype=np.bool_)
-        plan = np.empty((n_pts, 2), dtype=np.int64)
-        frac = np.empty(n_pts, dtype=np.float64)
-        half = (config.patch_size - 1) // 2
         scan_control = _share.new_control(gated=True)
         scan_args = (scan_control, channels, left, right, xs, ys, ds, occluded, values, float(config.alpha),
-                     bool(config.splatting), half, plan, frac)
+                     bool(config.splatting), (config.patch_size - 1) // 2)
         scan_job = _share.post(_scan_pass, scan_args)
         try:
             if config.mask_occlusions:
@@ -495,10 +486,8 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
                 s_lo = s_hi = 0.0  # from the keys
             else:
                 s_lo, s_hi = value_range(left, right, config)
-            unrolled = half == 1 and config.splatting and config.uniform_patch
             _prepare_sweep(lo_keys if need_minmax else _NO_KEYS, hi_keys if need_minmax else _NO_KEYS,
-                           per_stack if need_minmax else 0, float(s_lo), float(s_hi), values, xs, ys, ds, height,
-                           width, unrolled, plan, frac, scan_control)
+                           per_stack if need_minmax else 0, float(s_lo), float(s_hi), values, scan_control)
         except BaseException:
             scan_control[0] = channels  # nothing for the helper to do ...
             scan_control[2] = 1  # ... and no reason to wait
