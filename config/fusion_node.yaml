@@ -178,7 +178,7 @@ fusion_node:
     classical.guided_cost_scale: 1.0
     # search only the disparity range seen by a fast 1/4-resolution pass
     classical.prune_range: true
-    # numba threads (0 = all available)
+    # threads of the cost and aggregation stages: 1 = the calling thread only; 0 = also one helper thread whenever a core is free
     classical.num_threads: 0
     # --- hints.*: levstereo_ros.hints.HintsConfig
     # LiDAR -> rectified left camera, 16 row-major values; overrides /tf_static (empty: use /tf_static)

@@ -101,12 +101,13 @@ def _forget_helper_after_fork() -> None:
 os.register_at_fork(after_in_child=_forget_helper_after_fork)
 
 
-def run_concurrently(calls: Sequence[Callable[[], object]]) -> None:
+def run_concurrently(calls: Sequence[Callable[[], object]], *, use_helper: bool = True) -> None:
     """Run ``calls`` (independent, GIL-releasing) on this thread and the helper thread; return when all are
-    done. An exception of any call is raised here, after every started call has finished."""
+    done. An exception of any call is raised here, after every started call has finished. ``use_helper=False``
+    runs them in turn on this thread."""
     if len(calls) == 0:
         return
     job = _Job(calls)
-    if len(calls) > 1:
+    if len(calls) > 1 and use_helper:
         _get_helper().offer(job)
     job.run()

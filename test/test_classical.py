@@ -262,6 +262,17 @@ def test_deterministic_and_independent_of_value_scale(scene, backbone):
     np.testing.assert_array_equal(a, backbone.predict(left * 4.0 - 3.0, right * 4.0 - 3.0))
 
 
+def test_calling_thread_only_gives_the_same_answer(scene):
+    # num_threads = 1 keeps the cost blocks and the two sweeps on the calling thread: same disparities
+    left, right = render_stacks(scene, "mdes")
+    both = create(max_disparity=D).predict(left, right)
+    alone = create(max_disparity=D, num_threads=1).predict(left, right)
+    np.testing.assert_array_equal(both, alone)
+    assert np.count_nonzero(both) > 0
+    with pytest.raises(ConfigError, match="num_threads"):
+        ClassicalConfig(num_threads=3)
+
+
 def test_larger_image(backbone_full=None):
     pair = synthetic_pair(np.random.default_rng(3), 240, 320, 96)
     left, right = render_stacks(pair, "tore")

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from levstereo_core.representations._concurrent import run_concurrently
+from levstereo_core.worksharing import run_concurrently
 
 
 def test_every_call_runs_once():

@@ -1,8 +1,10 @@
 """numba kernels of the classical matcher: stack quantisation, matching cost, semi-global aggregation, selection.
 
-Only the two big stages (matching cost, aggregation + selection) are parallel: the small ones (statistics,
-quantisation, texture, …) are serial on purpose. On a loaded machine every parallel region waits until the OS
-schedules all its threads, which costs more than these kernels' work.
+Only the two big stages (matching cost, aggregation + selection) use a second thread, through
+:func:`levstereo_core.worksharing.run_concurrently` rather than ``numba.prange``: the calling thread runs every
+part the helper thread has not started, so on a loaded machine (where an OpenMP region would wait at its barrier
+for a thread without a core) they are never much slower than serial. The small stages (statistics,
+quantisation, texture, …) are serial.
 
 Data layout (all C-contiguous):
 
@@ -14,7 +16,7 @@ Data layout (all C-contiguous):
   ``d_offset … d_offset + D − 1`` (D ≤ max_disparity when the range is pruned);
 * half-aggregated cost ``total`` (H, W, D) uint16: the paths of one sweep, written by that sweep.
 
-Aggregation runs as two independent sweeps (the two numba threads): the *forward* sweep goes top→bottom and
+Aggregation runs as two independent sweeps (the caller and the helper thread): the *forward* sweep goes top→bottom and
 carries the paths left→right and top→bottom (8 paths: also the two top diagonals); the *backward* sweep goes
 bottom→top with the mirrored paths. Each sweep first covers its own half of the image (writing ``total``), then
 the other half, where it adds what the other sweep wrote, and — the row now complete — selects that row's
@@ -27,10 +29,13 @@ and keep one reduction per loop (LLVM vectorises those, 16 × uint16 lanes).
 """
 from __future__ import annotations
 
+from functools import partial
+
 import numba
 import numpy as np
 
 from levstereo_core.jit import kernel, kernel_with, parallel_kernel
+from levstereo_core.worksharing import run_concurrently
 
 SENTINEL = np.uint16(0x3FFF)
 """Path cost outside the disparity range (the d−1 / d+1 neighbours of the first/last candidate): never minimal."""
@@ -301,8 +306,8 @@ def _roll_window_row(pix, radius, run, vsum, slot, factor, out):
             out[x, d] = np.uint8(min(np.float32(v) * f, np.float32(255.0)))
 
 
-@parallel_kernel
-def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_block, d_offset, cost):
+def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_block, d_offset, cost, *,
+                  concurrent=True):
     """Window cost: box sum over (2r+1)² of the per-pixel channel-summed truncated absolute differences.
 
     ``cost[y, x, d] = min(255, ⌊factor · Σ_window Σ_c min(|qL_c(x) − qR_c(x−d)|, T)⌋)`` (uint8); the window is
@@ -311,33 +316,39 @@ def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_b
     ``(2r+1)² · C · T < 2^16``).
 
     Args: q_left (H, C, W), q_right_mirror (H, C, W + D_full) uint8; d_offset: disparity of candidate 0
-    (candidates ``d_offset … d_offset + D − 1``, at most D_full − 1); cost (H, W, D) uint8 output.
+    (candidates ``d_offset … d_offset + D − 1``, at most D_full − 1); cost (H, W, D) uint8 output;
+    ``concurrent``: blocks of ``rows_per_block`` rows may run on the helper thread (see
+    :func:`levstereo_core.worksharing.run_concurrently`).
     """
+    H = cost.shape[0]
+    run_concurrently([partial(_cost_rows, q_left, q_right_mirror, radius, truncation, factor, y, min(H, y + rows_per_block),
+                              d_offset, cost) for y in range(0, H, rows_per_block)], use_helper=concurrent)
+
+
+@kernel
+def _cost_rows(q_left, q_right_mirror, radius, truncation, factor, y_begin, y_end, d_offset, cost):
+    """:func:`matching_cost` of the rows ``y_begin … y_end − 1`` (one block: blocks are independent)."""
     H, W, D = cost.shape
     C = q_left.shape[1]
     worst = np.uint8(truncation * C)
-    n_blocks = (H + rows_per_block - 1) // rows_per_block
     n_ring = 2 * radius + 1
-    for b in numba.prange(n_blocks):
-        y_begin = b * rows_per_block
-        y_end = min(H, y_begin + rows_per_block)
-        pix = np.empty((W, D), np.uint8)
-        run = np.empty(D, np.uint16)
-        ring = np.zeros((n_ring, W, D), np.uint16)
-        vsum = np.zeros((W, D), np.uint16)
-        scratch = np.empty((W, D), np.uint8)
-        # window rows of y_begin − 1: y_begin − 1 − r … y_begin − 1 + r (clamped = replicated border); each output
-        # row then rolls the window by one row
-        for k in range(n_ring):
-            yy = min(max(y_begin - 1 - radius + k, 0), H - 1)
-            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
-            _roll_window_row(pix, radius, run, vsum, ring[k], factor, scratch)
-        oldest = 0
-        for y in range(y_begin, y_end):
-            yy = min(y + radius, H - 1)
-            _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
-            _roll_window_row(pix, radius, run, vsum, ring[oldest], factor, cost[y])
-            oldest = (oldest + 1) % n_ring
+    pix = np.empty((W, D), np.uint8)
+    run = np.empty(D, np.uint16)
+    ring = np.zeros((n_ring, W, D), np.uint16)
+    vsum = np.zeros((W, D), np.uint16)
+    scratch = np.empty((W, D), np.uint8)
+    # window rows of y_begin − 1: y_begin − 1 − r … y_begin − 1 + r (clamped = replicated border); each output
+    # row then rolls the window by one row
+    for k in range(n_ring):
+        yy = min(max(y_begin - 1 - radius + k, 0), H - 1)
+        _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
+        _roll_window_row(pix, radius, run, vsum, ring[k], factor, scratch)
+    oldest = 0
+    for y in range(y_begin, y_end):
+        yy = min(y + radius, H - 1)
+        _pixel_cost_row(q_left, q_right_mirror, yy, truncation, worst, d_offset, pix)
+        _roll_window_row(pix, radius, run, vsum, ring[oldest], factor, cost[y])
+        oldest = (oldest + 1) % n_ring
 
 
 @kernel
@@ -741,11 +752,10 @@ def _sweep_rows(cost, total, y_first, n_rows, backward, second_half, diagonals, 
                       arg_right, out)
 
 
-@parallel_kernel
 def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
                          subpixel, out,
                          fvert, fdiag_a, fdiag_b, fmins, fscratch, frow, fleft, fbest, farg,
-                         bvert, bdiag_a, bdiag_b, bmins, bscratch, brow, bleft, bbest, barg):
+                         bvert, bdiag_a, bdiag_b, bmins, bscratch, brow, bleft, bbest, barg, *, concurrent=True):
     """Semi-global aggregation of ``cost`` (H, W, D) uint8 (4 or 8 paths) and disparity selection into ``out``.
 
     ``total`` (H, W, D) uint16 is scratch space for the half-aggregated rows. The forward (``f*``) and backward
@@ -754,18 +764,15 @@ def aggregate_and_select(cost, total, diagonals, p1, p2, valid_mask, d_offset, d
     """
     H = cost.shape[0]
     mid = H // 2
-    for phase in range(2):
-        second = phase == 1
-        for task in numba.prange(2):
-            if task == 0:  # forward sweep: rows 0 … mid−1, then mid … H−1
-                y0 = 0 if phase == 0 else mid
-                n = mid if phase == 0 else H - mid
-                _sweep_rows(cost, total, y0, n, False, second, diagonals, p1, p2, fvert, fdiag_a, fdiag_b, fmins,
-                            fscratch, frow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel,
-                            fleft, fbest, farg, out)
-            else:  # backward sweep: rows H−1 … mid, then mid−1 … 0
-                y0 = H - 1 if phase == 0 else mid - 1
-                n = H - mid if phase == 0 else mid
-                _sweep_rows(cost, total, y0, n, True, second, diagonals, p1, p2, bvert, bdiag_a, bdiag_b, bmins,
-                            bscratch, brow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance, subpixel,
-                            bleft, bbest, barg, out)
+    for second in (False, True):
+        # forward sweep: rows 0 … mid−1, then mid … H−1; backward sweep: rows H−1 … mid, then mid−1 … 0
+        forward = (mid, H - mid) if second else (0, mid)
+        backward = (mid - 1, mid) if second else (H - 1, H - mid)
+        run_concurrently([
+            partial(_sweep_rows, cost, total, forward[0], forward[1], False, second, diagonals, p1, p2, fvert,
+                    fdiag_a, fdiag_b, fmins, fscratch, frow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
+                    subpixel, fleft, fbest, farg, out),
+            partial(_sweep_rows, cost, total, backward[0], backward[1], True, second, diagonals, p1, p2, bvert,
+                    bdiag_a, bdiag_b, bmins, bscratch, brow, valid_mask, d_offset, d_full, uniqueness, lr_tolerance,
+                    subpixel, bleft, bbest, barg, out),
+        ], use_helper=concurrent)

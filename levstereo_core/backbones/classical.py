@@ -37,7 +37,6 @@ import dataclasses
 import threading
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from levstereo_core.backbones import _sgm
@@ -75,7 +74,8 @@ class ClassicalConfig:
     guided_c: float = param(0.1, "Guided: Gaussian width in px (paper: 0.1)")
     guided_cost_scale: float = param(1.0, "Guided: cost units per unit of −log weight (λ)")
     prune_range: bool = param(True, "search only the disparity range seen by a fast 1/4-resolution pass")
-    num_threads: int = param(0, "numba threads (0 = all available)")
+    num_threads: int = param(0, "threads of the cost and aggregation stages: 1 = the calling thread only; "
+                                "0 = also one helper thread whenever a core is free")
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_disparity <= 1024:
@@ -100,8 +100,8 @@ class ClassicalConfig:
             raise ConfigError(f"paths must be 4 or 8, got {self.paths}")
         if self.guided_k <= 0 or self.guided_c <= 0 or self.guided_cost_scale < 0:
             raise ConfigError("guided_k and guided_c must be positive and guided_cost_scale non-negative")
-        if self.num_threads < 0:
-            raise ConfigError(f"num_threads must be ≥ 0, got {self.num_threads}")
+        if self.num_threads not in (0, 1):
+            raise ConfigError(f"num_threads must be 0 (caller + helper thread) or 1 (caller only), got {self.num_threads}")
 
 
 class _Workspace:
@@ -234,14 +234,17 @@ class ClassicalBackbone:
         # never compress below the plain bound scaling (255 = worst possible)
         return max(cfg.mismatch_cost / (n_win * expected), 255.0 / worst)
 
-    def _cost(self, ws: _Workspace, C: int, levels: int, d_offset: int, cost: np.ndarray) -> None:
+    def _cost(self, ws: _Workspace, C: int, levels: int, d_offset: int, cost: np.ndarray,
+              concurrent: bool = True) -> None:
         cfg = self.config
         r = cfg.window_radius
         trunc = max(1, int(round(cfg.truncation * levels)))
         # window sums stay < 2^16 (C·levels ≤ 255, (2r+1)² ≤ 225); the uint8 cost saturates at 255
         factor = self._cost_factor(ws, levels, trunc)
-        rows_per_block = max(8, -(-cost.shape[0] // 8))  # 8 blocks: few border re-computations, balanced
-        _sgm.matching_cost(ws.q_left, ws.q_right_mirror, r, trunc, factor, rows_per_block, d_offset, cost)
+        # 8 blocks, claimed one at a time by the caller and the helper: few border re-computations, balanced
+        rows_per_block = max(8, -(-cost.shape[0] // 8))
+        _sgm.matching_cost(ws.q_left, ws.q_right_mirror, r, trunc, factor, rows_per_block, d_offset, cost,
+                           concurrent=concurrent)
 
     def matching_cost(self, left_stack, right_stack) -> np.ndarray:
         """The uint8 (H, W, max_disparity) cost volume of a pair (a copy; 0 = best, 255 = worst)."""
@@ -296,13 +299,8 @@ class ClassicalBackbone:
         small_r = np.empty((C, h, w), np.float32)
         _sgm.block_mean(left, f, small_l)
         _sgm.block_mean(right, f, small_r)
-        # the coarse pass is ~1/64 of the work: serial, so it never waits for a second thread to be scheduled
-        threads = numba.get_num_threads()
-        numba.set_num_threads(1)
-        try:
-            coarse = self._coarse._match(small_l, small_r, None, 0, d_coarse)
-        finally:
-            numba.set_num_threads(threads)
+        # the coarse pass is ~1/64 of the work: on the calling thread only
+        coarse = self._coarse._match(small_l, small_r, None, 0, d_coarse, concurrent=False)
         # the leftmost columns are left out: where x < d the true match lies outside the right image, and
         # whatever wins there (often a tiny disparity) says nothing about the scene's range
         coarse = coarse[:, min(16, w // 8):]
@@ -324,14 +322,16 @@ class ClassicalBackbone:
         return first, count
 
     def _match(self, left: np.ndarray, right: np.ndarray, hints: np.ndarray | None, d_offset: int,
-               count: int) -> np.ndarray:
-        """Match the candidates ``d_offset … d_offset + count − 1`` (checked, contiguous float32 inputs)."""
+               count: int, *, concurrent: bool = True) -> np.ndarray:
+        """Match the candidates ``d_offset … d_offset + count − 1`` (checked, contiguous float32 inputs);
+        ``concurrent``: the two big stages may use the helper thread (unless ``num_threads`` is 1)."""
         cfg = self.config
         C, H, W = left.shape
         ws = self._workspace_for(C, H, W)
         cost, total = ws.volumes(count)
         levels = self._quantise(left, right, ws)
-        self._cost(ws, C, levels, d_offset, cost)
+        concurrent = concurrent and cfg.num_threads != 1
+        self._cost(ws, C, levels, d_offset, cost, concurrent)
         _sgm.texture_map(ws.q_left, cfg.content_radius, ws.gradient, ws.texture)
         # 0: no content (invalid), 1: match with every test, 2: hinted (the hint vouches for the match)
         content = (ws.texture > cfg.min_texture * levels).view(np.uint8)
@@ -345,7 +345,8 @@ class ClassicalBackbone:
             cost, total, cfg.paths == 8, cfg.p1, cfg.p2, content, d_offset, self.max_disparity,
             float(cfg.uniqueness_ratio), cfg.lr_tolerance, cfg.subpixel, out,
             f.vert, f.diag_a, f.diag_b, f.mins, f.scratch, f.row, f.best_left, f.best_right, f.arg_right,
-            b.vert, b.diag_a, b.diag_b, b.mins, b.scratch, b.row, b.best_left, b.best_right, b.arg_right)
+            b.vert, b.diag_a, b.diag_b, b.mins, b.scratch, b.row, b.best_left, b.best_right, b.arg_right,
+            concurrent=concurrent)
         return out
 
     # ------------------------------------------------------------------------------------------- predict
@@ -368,15 +369,9 @@ class ClassicalBackbone:
         C, H, W = left.shape
         hint_map = self._check_hints(hints, (H, W))
         with self._lock:
-            threads = numba.get_num_threads()  # per calling thread in numba: restored for the caller
-            if cfg.num_threads:
-                numba.set_num_threads(min(cfg.num_threads, numba.config.NUMBA_NUM_THREADS))
-            try:
-                first, count = self._candidate_range(left, right, hint_map)
-                self.last_candidates = (first, count)
-                return self._match(left, right, hint_map, first, count)
-            finally:
-                numba.set_num_threads(threads)
+            first, count = self._candidate_range(left, right, hint_map)
+            self.last_candidates = (first, count)
+            return self._match(left, right, hint_map, first, count)
 
     def __repr__(self) -> str:
         return f"ClassicalBackbone({self.config})"

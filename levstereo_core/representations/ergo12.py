@@ -21,7 +21,7 @@ everything else, torch_scatter sums in event order): ``t_s`` is computed in floa
 
 Algorithm: the work is five independent *shares* (w0: ch0, ch9; w2: ch2, ch6; w3: ch1; w1 + w4: ch8, ch10,
 ch11; w5 + w6: ch3, ch4, ch5, ch7), run on two threads when the second core is free
-(:func:`~levstereo_core.representations._concurrent.run_concurrently`). Each share makes one pass over its
+(:func:`~levstereo_core.worksharing.run_concurrently`). Each share makes one pass over its
 events into per-pixel planes — "last write wins" stores (torch_scatter's ``max`` of times is the last
 event's time because times never decrease), occupancy flags, integer counts and float64 sums in event order
 — and then scales its own channels: the float32 channels in place, with their maximum known from the pass
@@ -46,7 +46,7 @@ from levstereo_core.representations._common import (
     scratch,
     zeroed_scratch,
 )
-from levstereo_core.representations._concurrent import run_concurrently
+from levstereo_core.worksharing import run_concurrently
 
 CHANNELS = 12
 

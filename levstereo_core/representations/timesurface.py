@@ -20,7 +20,7 @@ official code divides 0/0) is all zeros.
 Algorithm: the value range is known before any surface is written (the per-slice maximum is the polarity's
 newest event, the minimum the never-hit value, because exp is monotone), so each surface is written once,
 already scaled. The two polarities are independent and run as two calls, on two threads when the second
-core is free (:func:`~levstereo_core.representations._concurrent.run_concurrently`). Per polarity a memory
+core is free (:func:`~levstereo_core.worksharing.run_concurrently`). Per polarity a memory
 of one int32 key per pixel takes each slice's events (stores only: the other polarity's events go to a
 spare entry), then every pixel of the surface is written from its key. For microsecond data (checked over
 the whole window) the key is the time in whole µs since T0 and the scaled value of every age comes from a
@@ -44,7 +44,7 @@ from levstereo_core.representations._common import (
     is_us_aligned,
     scratch,
 )
-from levstereo_core.representations._concurrent import run_concurrently
+from levstereo_core.worksharing import run_concurrently
 
 CHANNELS = 12
 LUT_CAP = 1 << 20
