@@ -85,7 +85,14 @@ class _Job:
         self.error: BaseException | None = None
 
 
-_enabled = (os.cpu_count() or 1) >= 2
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))  # the cores this process may run on, not the machine's
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+_enabled = _cores() >= 2
 _lock = threading.Lock()
 _queue: queue.SimpleQueue | None = None
 _MAX_PENDING = 2  # jobs waiting for a starved helper hold their arrays; beyond this the caller works alone
