@@ -156,11 +156,12 @@ def node_executable(name: str) -> str:
 
 
 class NodeProcess:
-    """One node in its own process. Use as a context manager or call :meth:`stop`."""
+    """One node in its own process (``env``: variables added to its environment). Use as a context manager or
+    call :meth:`stop`."""
 
     def __init__(self, name: str, domain_id: int, log_dir: Path, *, params: dict | None = None,
                  params_files: list | None = None, remaps: dict | None = None, node_name: str | None = None,
-                 ros_args: list | None = None):
+                 ros_args: list | None = None, env: dict | None = None):
         self.name = name
         self.log_path = Path(log_dir) / f"{node_name or name}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -185,7 +186,8 @@ class NodeProcess:
             _LIVE = weakref.WeakSet()
             atexit.register(_stop_all)
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     env=ros_env(domain_id), cwd=str(REPO), start_new_session=True,
+                                     env={**ros_env(domain_id), **(env or {})}, cwd=str(REPO),
+                                     start_new_session=True,
                                      preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
         _LIVE.add(self)
         self._reader = threading.Thread(target=self._pump, daemon=True)

@@ -68,6 +68,7 @@ class Counters:
 
 
 EXECUTORS = ("events", "multi_threaded", "single_threaded")
+MAX_DISPATCH_FAILURES = 100  # consecutive executor failures before a node gives up (exit status 1)
 
 
 def make_executor(num_threads: int = 4):
@@ -103,16 +104,34 @@ def run(node_factory: Callable[[], "rclpy.node.Node"], args=None, *, num_threads
             return 2
         executor.add_node(node)
         done = getattr(node, "done", None)  # an rclpy Future a node completes when it is finished (replay)
+        failures = 0
         try:
             # spin_once in a loop, not spin(): the EventsExecutor's spin() does not return when a signal
             # shuts the context down (checked with rclpy 9 / Jazzy), spin_once does.
             while rclpy.ok() and not (done is not None and done.done()):
-                executor.spin_once(timeout_sec=0.1)
+                try:
+                    executor.spin_once(timeout_sec=0.1)
+                    failures = 0
+                except (KeyboardInterrupt, ExternalShutdownException):
+                    raise
+                except Exception as exc:  # noqa: BLE001 - one failed dispatch must not end the node
+                    # Seen once in ~20 runs on a use_sim_time node while /clock jumped back: the EventsExecutor
+                    # raised "RuntimeError: Unable to convert call argument '0' to Python object" from inside
+                    # spin_once, which used to end the process with a traceback.
+                    if not rclpy.ok():
+                        break
+                    failures += 1
+                    node.get_logger().error(f"executor: a callback dispatch failed ({failures} in a row): {exc!r}",
+                                            throttle_duration_sec=5.0)
+                    if failures >= MAX_DISPATCH_FAILURES:
+                        node.get_logger().fatal(f"executor: {failures} dispatch failures in a row; stopping")
+                        status = 1
+                        break
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
             executor.shutdown(timeout_sec=1.0)
-        status = int(getattr(node, "exit_status", 0))
+        status = status or int(getattr(node, "exit_status", 0))
     finally:
         if node is not None:
             close = getattr(node, "close", None)

@@ -680,7 +680,13 @@ def test_fusion_node_restart(rig):
     old.proc.kill()
     old.wait_exit(10)
     killed = time.time_ns()
-    new = NodeProcess("fusion_node", DOMAIN, rig.log_dir / "restarted", node_name=FUSION, params=FUSION_PARAMS)
+    # The new process gets the killed one's DDS participant id, hence its shared-memory port. Fast DDS then
+    # delivered none of the test's event packets to it over shared memory in about 1 run in 6 (camera infos and
+    # hints did arrive; 5 of 28 runs, before and after the request-queue change; 0 of 10 over UDP): a transport
+    # defect, documented in docs/reliability_nodes.md. The restarted node talks UDP, so this test checks the
+    # node's recovery, not that defect.
+    new = NodeProcess("fusion_node", DOMAIN, rig.log_dir / "restarted", node_name=FUSION, params=FUSION_PARAMS,
+                      env={"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"})
     rig.nodes[FUSION] = new
     new.wait_for_log("ready to serve", 120)
     rig.wait_fused(3, stamp_min=killed, timeout=40, what="bth disparities from the restarted fusion_node")
