@@ -482,3 +482,18 @@ def test_equals_the_pure_numpy_reference(rng, cfg, n_events):
     assert len(out_l) > len(left) or cfg.count_mode == "keep_total"
     assert out_l.equals(ref_l) and out_r.equals(ref_r)
     assert out_l.is_time_sorted() and out_r.is_time_sorted()
+
+
+def test_two_thread_merge_when_every_hint_is_occluded(rng):
+    """The two-thread merge starts copying before the occlusion test: if no hint survives, the inputs still come
+    back as they are (and a later call is unaffected)."""
+    left, right = _stream(rng, 110_000, 0, 9_000_000), _stream(rng, 100_000, 0, 9_000_000)
+    cfg = BTHConfig(parallel_merge=True)
+    occluded_only = _one_hint(3, 10, 5.0)  # projects left of the right image: rejected by the heuristic
+    out_l, out_r = bth(left, right, occluded_only, t_z=0, config=cfg, rng=rng)
+    assert out_l is left and out_r is right
+    hints = np.zeros((H, W), np.float32)
+    hints[5:35:3, 25:60:3] = 6.0
+    ref = _reference_bth(left, right, hints, cfg, 0, seed=2)
+    out_l, out_r = bth(left, right, hints, t_z=0, config=cfg, rng=np.random.default_rng(2))
+    assert out_l.equals(ref[0]) and out_r.equals(ref[1])

@@ -295,7 +295,7 @@ def _prepare_sweep(lo_keys, hi_keys, per_stack, s_lo, s_hi, values, control):
     return s_lo, s_hi
 
 
-_PREFETCH_AHEAD = 4  # hints: the patch rows of hint i + 4 are requested while hint i is blended
+_PREFETCH_AHEAD = 8  # hints: the patch rows of hint i + 8 are requested while hint i is blended
 
 
 @kernel
