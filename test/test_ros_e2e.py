@@ -47,14 +47,20 @@ def run(tmp_path_factory):
         nodes["lidar"] = NodeProcess("lidar_node", DOMAIN, out, params_files=[params])
         nodes["fusion"] = NodeProcess("fusion_node", DOMAIN, out, params_files=[params])
         nodes["fusion"].wait_for_log("ready to serve", 240)
+        # /disparity is volatile: the test's subscription must know fusion_node's publisher before the first
+        # disparity is published, or that one never reaches it
+        peer.wait_for_publishers("/disparity", 1, timeout=60)
         replay = NodeProcess("replay_node", DOMAIN, out, params_files=[params], params={"replay.bag": str(BAG)})
         assert replay.wait_exit(120) == 0, replay.log[-3000:]
         assert "Traceback" not in replay.log
         try:
             peer.wait_for(lambda: len(disparities) >= len(gt_stamps), 420, "a disparity per ground-truth frame")
         except AssertionError as exc:  # say why: the nodes' logs (foreign traffic shows as resets, 160x120 ...)
+            got = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in list(disparities)}
+            missing = [k for k, t in enumerate(gt_stamps) if t not in got]
             logs = "\n".join(f"--- {name}:\n{node.log[-2500:]}" for name, node in nodes.items())
-            raise AssertionError(f"{exc} ({len(disparities)} of {len(gt_stamps)}; domain {DOMAIN})\n{logs}") from None
+            raise AssertionError(f"{exc}: {len(got)} of {len(gt_stamps)} received, frames {missing} missing "
+                                 f"(domain {DOMAIN})\n{logs}") from None
         nodes["evaluator"].wait_for_log(rf"{len(gt_stamps)} frames: 1PE")
         for node in nodes.values():
             node.assert_clean_exit()
