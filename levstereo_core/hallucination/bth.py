@@ -101,13 +101,10 @@ class BTHConfig:
     official_shift_ns: int = param(1000, "the official -1 us shift, in ns")
     count_mode: str = param("add", "add = fictitious events on top of the N real ones (official); keep_total = "
                             "drop as many of the oldest real events per stream", choices=("add", "keep_total"))
-    # parallel_merge now shares the whole merge with the helper thread (_share) when a core is free; measured on
-    # the idle 2-core machine 1.4-1.6 ms instead of 2.0 ms per stereo pair (bench.hallucination), and on a busy
-    # machine no worse than one thread (the caller never waits for a helper that did not start). The default and
-    # the description below still say what the generated config/fusion_node.yaml says (a change of either needs
-    # `python -m levstereo_ros.parameter_files`).
-    parallel_merge: bool = param(False, "merge the right stream on a second thread for large streams (same "
-                                 "result; measured: marginal gain with a free core, a loss on a busy machine)")
+    # Measured (bench.hallucination): 1.4–1.6 ms instead of 2.0 ms per stereo pair on the idle 2-core machine,
+    # and on a busy machine no worse than one thread (the caller never waits for a helper that did not start).
+    parallel_merge: bool = param(True, "share the merge with a helper thread when a core is free (same result; "
+                                 "1.4–1.6 ms instead of 2.0 ms on the idle 2-core machine, no loss on a busy one)")
 
     def __post_init__(self) -> None:
         if self.num_slots < 1:
