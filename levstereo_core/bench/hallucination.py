@@ -2,8 +2,9 @@
 
 * BTH repeated (B = 12, K = 2, 3×3, occlusion masking) on 500 000 + 500 000 events with 3 000 hint points,
   including hint extraction, the occlusion test, generation and both merges: target ≤ 2 ms per stereo pair,
-  with the default config (``parallel_merge=False``: the calling thread alone, at about the memcpy floor of the
-  two streams plus the hint work) and with ``parallel_merge=True`` (work shared with the helper thread).
+  with the default config (``parallel_merge=True``: work shared with the helper thread when a core is free)
+  and, informative, with ``parallel_merge=False`` (the calling thread alone, at about the memcpy floor of the
+  two streams plus the hint work: what a busy machine falls back to).
 * VSH (3×3 uniform patches, α = 0.5, splatting, occlusions) on 12×480×640 stacks: target ≤ 2 ms on the
   pipeline's path, in place (``FusionPipeline`` owns the freshly built stacks); informative rows: the calling
   thread alone (what a busy machine falls back to), the two output copies (the API default, not the pipeline's
@@ -75,9 +76,10 @@ def run(quick: bool) -> list[BenchResult]:
     results.append(BenchResult("reference: copy both event streams (memcpy floor)", ms, "ms",
                                note=f"{n_events}+{n_events} events"))
     note = f"{n_events}+{n_events} events, 3000 hints"
-    for name, cfg, target in (("BTH repeated B=12 K=2 3x3, merge included, calling thread only (default config)",
+    for name, cfg, target in (("BTH repeated B=12 K=2 3x3, merge included (default config: parallel_merge)",
                                BTHConfig(), 2.0),
-                              ("BTH repeated, parallel_merge (2 threads)", BTHConfig(parallel_merge=True), 2.0),
+                              ("BTH repeated, calling thread only (parallel_merge=False)",
+                               BTHConfig(parallel_merge=False), None),
                               ("BTH single K=2 3x3, merge included", BTHConfig(mode="single"), None)):
         ms = time_call_ms(lambda: bth(left, right, hints, t_z=50_000_000, config=cfg, rng=gen), repeat=repeat)
         results.append(BenchResult(name, ms, "ms", target=target, note=note))
