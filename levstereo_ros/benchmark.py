@@ -252,6 +252,21 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict |
         peer.close()
 
 
+def prepare_run(args, name: str) -> tuple[Path, int, dict]:
+    """What every benchmark run needs: its log folder (``--log-dir`` or ``$TMPDIR/<name>_<pid>``), a ROS domain
+    (``ROS_DOMAIN_ID`` when set, else one reserved machine-wide so no other run shares it) and the extra
+    fusion_node parameters of ``-p NAME=VALUE`` (YAML values)."""
+    import yaml
+
+    from levstereo_ros.launch import reserve_domain
+
+    log_dir = Path(args.log_dir or Path(os.environ.get("TMPDIR", "/tmp")) / f"{name}_{os.getpid()}")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    domain = int(os.environ.get("ROS_DOMAIN_ID", 0)) or reserve_domain(name)
+    extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in args.param)}
+    return log_dir, domain, extra
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenario", choices=("latency", "realtime"))
@@ -260,12 +275,7 @@ def main(argv=None) -> int:
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
                         help="extra fusion_node parameter (YAML value), e.g. -p inference_nice=0")
     args = parser.parse_args(argv)
-    log_dir = Path(args.log_dir or Path(os.environ.get("TMPDIR", "/tmp")) / f"levstereo_bench_{os.getpid()}")
-    log_dir.mkdir(parents=True, exist_ok=True)
-    domain = int(os.environ.get("ROS_DOMAIN_ID", 0)) or (60 + os.getpid() % 30)
-    import yaml
-
-    extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in args.param)}
+    log_dir, domain, extra = prepare_run(args, "levstereo_bench")
     if args.scenario == "latency":
         result = bench_latency(args.quick, log_dir, domain, extra)
     else:

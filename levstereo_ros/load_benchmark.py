@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from levstereo_ros.benchmark import H, W, PacketTemplate, hint_image, random_dot_events
+from levstereo_ros.benchmark import H, W, PacketTemplate, hint_image, prepare_run, random_dot_events
 from levstereo_ros.launch import NodeProcess, Peer
 
 EVENT_BYTES = 13  # one history slot: x, y uint16, t int64, p int8
@@ -271,12 +271,7 @@ def main(argv=None) -> int:
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
                         help="extra fusion_node parameter (YAML value), e.g. -p history.capacity=2000000")
     args = parser.parse_args(argv)
-    import yaml
-
-    log_dir = Path(args.log_dir or Path(os.environ.get("TMPDIR", "/tmp")) / f"levstereo_load_{os.getpid()}")
-    log_dir.mkdir(parents=True, exist_ok=True)
-    domain = int(os.environ.get("ROS_DOMAIN_ID", 0)) or (60 + os.getpid() % 30)
-    extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in args.param)}
+    log_dir, domain, extra = prepare_run(args, "levstereo_load")
     result = bench_load(args.duration, args.rate, log_dir, domain, extra, args.packet_ms)
     print(json.dumps(result), flush=True)
     return 0
