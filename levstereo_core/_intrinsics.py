@@ -1,4 +1,5 @@
-"""Two LLVM operations numba does not expose, for the hallucination kernels (usable inside kernels only)."""
+"""Two LLVM operations numba does not expose (usable inside kernels only): ``fetch_add``, the atomic behind
+``levstereo_core.worksharing`` (re-exported there), and ``prefetch`` (VSH's sweep)."""
 from __future__ import annotations
 
 from llvmlite import ir

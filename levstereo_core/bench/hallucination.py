@@ -15,7 +15,7 @@ Inputs are synthetic and seeded; timings are medians (see ``bench.timing``). BTH
 merged streams / stacks must be written), so each comes with a "memcpy floor" reference line measured in the
 same run (one thread): on a machine whose memory bandwidth is shared, compare against it rather than the
 absolute number. The passes share their work with a helper thread when a second core is free
-(``hallucination._share``); the one-thread rows show what a busy machine falls back to.
+(``levstereo_core.worksharing``); the one-thread rows show what a busy machine falls back to.
 """
 from __future__ import annotations
 
@@ -58,8 +58,9 @@ def _scan(rng: np.random.Generator, n: int):
 
 
 def run(quick: bool) -> list[BenchResult]:
+    from levstereo_core import worksharing
     from levstereo_core.geometry import lidar_to_disparity
-    from levstereo_core.hallucination import BTHConfig, VSHConfig, _share, bth, vsh
+    from levstereo_core.hallucination import BTHConfig, VSHConfig, bth, vsh
 
     rng = np.random.default_rng(2024)
     repeat = 5 if quick else 30
@@ -95,13 +96,13 @@ def run(quick: bool) -> list[BenchResult]:
     ms = time_call_ms(lambda: vsh(work_l, work_r, hints, config=vsh_cfg, rng=gen, inplace=True), repeat=repeat)
     results.append(BenchResult("VSH 3x3 alpha=0.5 splatting, min/max range, in place (the pipeline's path)", ms,
                                "ms", target=2.0, note="12x480x640, 3000 hints"))
-    was_enabled = _share.enabled()
-    _share.set_enabled(False)
+    was_enabled = worksharing.enabled()
+    worksharing.set_enabled(False)
     try:
         ms = time_call_ms(lambda: vsh(work_l, work_r, hints, config=vsh_cfg, rng=gen, inplace=True),
                           repeat=repeat)
     finally:
-        _share.set_enabled(was_enabled)
+        worksharing.set_enabled(was_enabled)
     results.append(BenchResult("VSH in place, calling thread only", ms, "ms", note="busy-machine fallback"))
     ms = time_call_ms(lambda: vsh(stack_l, stack_r, hints, config=vsh_cfg, rng=gen), repeat=repeat)
     results.append(BenchResult("VSH with two output copies (API default)", ms, "ms",

@@ -41,7 +41,7 @@ intermediate array: the fictitious events are written straight into the output (
 per block) and every real event is copied once, shifted by the blocks before it, the sortedness check fused
 into the timestamp copy (:class:`_Merge`). The pass is cut into independent work units (the two views'
 fictitious events, 64 K real events each) that the calling thread shares with a helper thread when
-``parallel_merge`` is set and a core is free (``_share``: on a busy machine the caller simply does all units,
+``parallel_merge`` is set and a core is free (``worksharing``: on a busy machine the caller simply does all units,
 it never waits for a thread that did not start); then the real events up to the first slot time — about half
 of them — are copied while the hints are still being tested. The output buffers are recycled (``_pool``), so
 the merge does not pay a page fault per 4 KiB of output. Results are bit-identical whichever thread copies what.
@@ -56,15 +56,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from levstereo_core import worksharing
 from levstereo_core.config import ConfigError, param
 from levstereo_core.events import Events
 from levstereo_core.geometry import HintMap, hint_points
-from levstereo_core.hallucination import _share
 from levstereo_core.hallucination._pool import OUTPUT_POOL
-from levstereo_core.hallucination._intrinsics import fetch_add
-from levstereo_core.hallucination._share import claim, finished
 from levstereo_core.jit import kernel
 from levstereo_core.occlusion import visible_hints
+from levstereo_core.worksharing import claim, fetch_add, finished
 
 __all__ = ["BTHConfig", "BTHError", "bth", "slot_times", "window"]
 
@@ -385,7 +384,7 @@ def _merge_pass(control, n_units, chunk, fake, xs, ys, ds, slots, copies, slot_r
                 width, pol, l_x, l_y, l_t, l_p, l_start, l_lo, l_hi, l_cuts, l_off, l_blocks, l_counts, lo_x, lo_y,
                 lo_t, lo_p, r_x, r_y, r_t, r_p, r_start, r_lo, r_hi, r_cuts, r_off, r_blocks, r_counts, ro_x, ro_y,
                 ro_t, ro_p, decreases):
-    """(Part of) the merge of both streams as a shared pass (``_share``). With ``fake``, units 0 / 1 write the left
+    """(Part of) the merge of both streams as a shared pass (``worksharing``). With ``fake``, units 0 / 1 write the left
     / right fictitious events; the other units copy ``chunk`` real events each of ``[l_lo, l_hi)`` (left, first)
     and ``[r_lo, r_hi)`` (right). Every unit writes its own output range and depends on nothing another unit
     writes, so the result does not depend on which thread ran it. ``decreases[v]`` counts time decreases.
@@ -479,13 +478,13 @@ class _Merge:
         head_r = int(np.searchsorted(right.t, times[0], side="right"))
         self.heads = (head_l, head_r)
         self.units_a = -(-head_l // _CHUNK) + -(-head_r // _CHUNK)
-        self.control_a = _share.new_control()
+        self.control_a = worksharing.new_control()
         zeros = np.zeros(times.shape[0] + 1, dtype=np.int64)  # segment 0 is shifted by no block
         self.args_a = (self.control_a, self.units_a, _CHUNK, False, *_NO_HINTS,
                        left.x, left.y, left.t, left.p, 0, 0, head_l, zeros, zeros, zeros, zeros, *self.outs[0],
                        right.x, right.y, right.t, right.p, 0, 0, head_r, zeros, zeros, zeros, zeros, *self.outs[1],
                        self.decreases)
-        self.job_a = _share.post(_merge_pass, self.args_a)
+        self.job_a = worksharing.post(_merge_pass, self.args_a)
 
     def abandon(self) -> None:
         """No fictitious event after all: stop pass A (the helper may finish the unit it is on)."""
@@ -510,16 +509,16 @@ class _Merge:
             out_l, out_r = _output(n_l), _output(n_r)
             lo_l, lo_r = start_l, start_r
         n_units = 2 + -(-(len(left) - lo_l) // _CHUNK) + -(-(len(right) - lo_r) // _CHUNK)
-        control = _share.new_control()
+        control = worksharing.new_control()
         args = (control, n_units, _CHUNK, True, xs, ys, ds, slots, copies, slot_r, times, splat, half, height,
                 width, pol, left.x, left.y, left.t, left.p, start_l, lo_l, len(left), cuts_l, off_l, blocks_l,
                 count_l, *out_l, right.x, right.y, right.t, right.p, start_r, lo_r, len(right), cuts_r, off_r,
                 blocks_r, count_r, *out_r, self.decreases)
         if self.share:
-            job = _share.post(_merge_pass, args)  # the helper moves on to it after pass A
+            job = worksharing.post(_merge_pass, args)  # the helper moves on to it after pass A
             if self.early:
-                _share.join(self.job_a, _merge_pass, self.args_a, self.control_a, self.units_a)
-            _share.join(job, _merge_pass, args, control, n_units)
+                worksharing.join(self.job_a, _merge_pass, self.args_a, self.control_a, self.units_a)
+            worksharing.join(job, _merge_pass, args, control, n_units)
         else:
             _merge_pass(*args)
         if self.decreases[0]:

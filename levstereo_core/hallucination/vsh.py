@@ -28,12 +28,12 @@ we use the in-image neighbour only. The official right update for occluded point
 official code uses the unseeded numba RNG).
 
 Speed: two passes over the stacks, both memory-bound and shared with a helper thread when a core is free
-(``_share``; on a busy machine the calling thread does everything, bit-identically). The min/max pass (fused
+(``worksharing``; on a busy machine the calling thread does everything, bit-identically). The min/max pass (fused
 with the copies unless ``inplace``) runs in 256 KiB units over the int32 bit patterns, and starts on the helper
 while the calling thread extracts the hints, tests their occlusion and draws the random values. The sweep takes
 one channel per unit — channels never interact and within a channel the hints keep the official order, so any
 split gives the official bits — with an unrolled path for the default interior 3×3 patch and prefetches a few
-hints ahead; it is posted gated (``_share.new_control(gated=True)``) so the helper moves on to it without going
+hints ahead; it is posted gated (``worksharing.new_control(gated=True)``) so the helper moves on to it without going
 back to sleep. ``FusionPipeline`` hallucinates in place (it owns the freshly built stacks): no copies.
 """
 from __future__ import annotations
@@ -42,14 +42,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from levstereo_core import worksharing
+from levstereo_core._intrinsics import prefetch
 from levstereo_core.config import ConfigError, param
 from levstereo_core.geometry import HintMap, hint_points
-from levstereo_core.hallucination import _share
 from levstereo_core.hallucination._pool import OUTPUT_POOL
-from levstereo_core.hallucination._intrinsics import prefetch
-from levstereo_core.hallucination._share import claim, finished, open_gate, wait_open
 from levstereo_core.jit import kernel, kernel_with
 from levstereo_core.occlusion import visible_hints
+from levstereo_core.worksharing import claim, finished, open_gate, wait_open
 
 __all__ = ["VSHConfig", "VSHError", "vsh", "value_range"]
 
@@ -121,7 +121,7 @@ def _minmax_keys(src, lo_index, hi_index, dst, copy):
 
 @kernel
 def _range_pass(control, n_units, src_l, src_r, dst_l, dst_r, copy, lo_keys, hi_keys):
-    """Shared pass (``_share``) over both stacks (flat int32 views): units ``u < n_units // 2`` are chunks of the
+    """Shared pass (``worksharing``) over both stacks (flat int32 views): units ``u < n_units // 2`` are chunks of the
     left stack, the others of the right one; unit ``u`` stores its (min, max) keys at ``u`` (and copies its chunk
     with ``copy``). Returns the number of units this thread did."""
     per_stack = n_units // 2
@@ -300,7 +300,7 @@ _PREFETCH_AHEAD = 8  # hints: the patch rows of hint i + 8 are requested while h
 
 @kernel
 def _scan_pass(control, n_units, left, right, xs, ys, ds, occluded, values, alpha, splatting, half):
-    """Blend all hints into ``left``/``right`` (C, H, W) float32 in place, as a shared pass (``_share``) whose unit
+    """Blend all hints into ``left``/``right`` (C, H, W) float32 in place, as a shared pass (``worksharing``) whose unit
     ``j`` is channel ``j``; ``values`` (n, C, 1 or P²) float64, scaled by :func:`_prepare_sweep`, which opens the
     gate of the gated ``control``. Returns the number of units this thread did.
 
@@ -455,14 +455,14 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
     if need_minmax or copy:
         per_stack = max(1, -(-left.size // _RANGE_CHUNK))
         range_units = 2 * per_stack
-        range_control = _share.new_control()
+        range_control = worksharing.new_control()
         lo_keys = np.empty(range_units, dtype=np.int32)
         hi_keys = np.empty(range_units, dtype=np.int32)
         src_l, src_r = (left_in, right_in) if copy else (left, right)
         range_args = (range_control, range_units, src_l.reshape(-1).view(np.int32),
                       src_r.reshape(-1).view(np.int32), left.reshape(-1).view(np.int32),
                       right.reshape(-1).view(np.int32), copy, lo_keys, hi_keys)
-        range_job = _share.post(_range_pass, range_args)
+        range_job = worksharing.post(_range_pass, range_args)
 
     xs, ys, ds = hint_points(disparity)
     n_pts = xs.shape[0]
@@ -472,16 +472,16 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
         area = config.patch_size * config.patch_size
         values = np.empty((n_pts, channels, 1 if config.uniform_patch else area), dtype=np.float64)
         occluded = np.zeros(n_pts, dtype=np.bool_)
-        scan_control = _share.new_control(gated=True)
+        scan_control = worksharing.new_control(gated=True)
         scan_args = (scan_control, channels, left, right, xs, ys, ds, occluded, values, float(config.alpha),
                      bool(config.splatting), (config.patch_size - 1) // 2)
-        scan_job = _share.post(_scan_pass, scan_args)
+        scan_job = worksharing.post(_scan_pass, scan_args)
         try:
             if config.mask_occlusions:
                 np.logical_not(visible_hints(xs, ys, ds, height, width), out=occluded)
             rng.random(out=values)
             if need_minmax or copy:
-                _share.join(range_job, _range_pass, range_args, range_control, range_units)
+                worksharing.join(range_job, _range_pass, range_args, range_control, range_units)
             if need_minmax:
                 s_lo = s_hi = 0.0  # from the keys
             else:
@@ -492,9 +492,9 @@ def vsh(left_stack: np.ndarray, right_stack: np.ndarray, hints, *, config: VSHCo
             scan_control[0] = channels  # nothing for the helper to do ...
             scan_control[2] = 1  # ... and no reason to wait
             raise
-        _share.join(scan_job, _scan_pass, scan_args, scan_control, channels)
+        worksharing.join(scan_job, _scan_pass, scan_args, scan_control, channels)
     elif need_minmax or copy:
-        _share.join(range_job, _range_pass, range_args, range_control, range_units)
+        worksharing.join(range_job, _range_pass, range_args, range_control, range_units)
     if squeeze:
         return left[0], right[0]
     return left, right
