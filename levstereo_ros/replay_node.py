@@ -128,29 +128,10 @@ class ReplayNode(Node):
             self._recording = open_recording(path)
         except BagReadError as exc:
             raise ConfigError(f"replay.bag {path!r} cannot be played: {exc}") from exc
-        # Playback needs the raw CDR of chosen connections between two times, which the Recording's public
-        # API (decoded core types) does not offer: its rosbags reader, opened after the bounds checks, is used.
-        reader = self._recording._reader
-        if not reader.is2:
+        if not self._recording.is_rosbag2:
             self._recording.close()
             raise ConfigError(f"{path!r} is a ROS 1 bag; replay_node plays rosbag2 recordings")
-        return reader
-
-    def _messages(self, **kwargs):
-        """``reader.messages(**kwargs)``, a storage error (corrupt chunk, zstd, sqlite) raised as
-        :class:`BagReadError` naming the bag."""
-        from levstereo_core.bagio import BagReadError
-
-        messages = self._reader.messages(**kwargs)
-        while True:
-            try:
-                item = next(messages)
-            except StopIteration:
-                return
-            except Exception as exc:  # noqa: BLE001 - rosbags, sqlite3, zstd and struct raise their own types
-                raise BagReadError(f"{self.config.bag}: cannot read the messages (corrupt or truncated bag): "
-                                   f"{type(exc).__name__}: {exc}") from exc
-            yield item
+        return self._recording  # raw CDR of chosen connections between two times: Recording.raw_messages
 
     def _make_publishers(self) -> None:
         wanted = set(self.config.topics)
@@ -177,7 +158,7 @@ class ReplayNode(Node):
             raise ConfigError(f"nothing to play in {self.config.bag!r} (topics {sorted(wanted) or 'all'})")
         topics = sorted({p[1] for p in self._outputs.values()})
         self.get_logger().info(f"playing {self.config.bag} ({self._reader.message_count} messages, "
-                               f"{self._reader.duration / 1e9:.2f} s) on {', '.join(topics)}")
+                               f"{(self._reader.end_time - self._reader.start_time) / 1e9:.2f} s) on {', '.join(topics)}")
 
     def _wait_for_subscribers(self) -> bool:
         wanted = self._wanted_subscribers
@@ -252,14 +233,14 @@ class ReplayNode(Node):
         latched = [c for c in connections if self._outputs[c.id][3]]
         if latched and start > reader.start_time:
             # Latched state recorded before the start offset (e.g. /tf_static at t = 0) is still in force.
-            for conn, _t, raw in self._messages(connections=latched, start=reader.start_time, stop=start):
+            for conn, _t, raw in reader.raw_messages(latched, start=reader.start_time, stop=start):
                 self._outputs[conn.id][0].publish(bytes(raw))
         while True:
             wall_t0 = time.perf_counter()
             last_clock = [-1e9]
             self._publish_clock(start)
             self._count = 0
-            for conn, t_ns, raw in self._messages(connections=connections, start=start, stop=stop):
+            for conn, t_ns, raw in reader.raw_messages(connections, start=start, stop=stop):
                 due = wall_t0 + (t_ns - start) / 1e9 / cfg.rate
                 if not self._sleep_until(due, start, wall_t0, last_clock):
                     return

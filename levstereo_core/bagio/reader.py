@@ -172,19 +172,38 @@ class Recording:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _connections(self, topics=None):
-        return [c for c in self._reader.connections if topics is None or c.topic in topics]
+    # ------------------------------------------------------------------------------------------ raw access
+    @property
+    def connections(self) -> list:
+        """The bag's connections (rosbags ``Connection``: ``id``, ``topic``, ``msgtype``, ``msgdef``, …)."""
+        return list(self._reader.connections)
 
-    def _messages(self, topics=None):
-        """``(connection, log time, raw)`` of ``topics`` (all by default) in log-time order.
+    @property
+    def is_rosbag2(self) -> bool:
+        return bool(self._reader.is2)
+
+    @property
+    def start_time(self) -> int:
+        """Log time of the first message (ns)."""
+        return int(self._reader.start_time)
+
+    @property
+    def end_time(self) -> int:
+        """One past the log time of the last message (ns)."""
+        return int(self._reader.end_time)
+
+    @property
+    def message_count(self) -> int:
+        return int(self._reader.message_count)
+
+    def raw_messages(self, connections=None, start: int | None = None, stop: int | None = None):
+        """``(connection, log time ns, raw CDR bytes)`` of ``connections`` (all by default) with
+        ``start <= t < stop``, in log-time order — for replaying a bag unchanged.
 
         A corrupt or truncated storage file surfaces as :class:`BagReadError` naming the bag, not as the storage
         library's own error (rosbags, sqlite, zstd and struct each raise their own types).
         """
-        connections = self._connections(topics)
-        if not connections:
-            return  # rosbags reads every connection when given none
-        messages = self._reader.messages(connections=connections)
+        messages = self._reader.messages(connections=connections or (), start=start, stop=stop)
         while True:
             try:
                 item = next(messages)
@@ -194,6 +213,16 @@ class Recording:
                 raise BagReadError(f"{self.path}: cannot read the messages (corrupt or truncated bag): "
                                    f"{type(exc).__name__}: {exc}") from exc
             yield item
+
+    def _connections(self, topics=None):
+        return [c for c in self._reader.connections if topics is None or c.topic in topics]
+
+    def _messages(self, topics=None):
+        """``(connection, log time, raw)`` of ``topics`` (all by default) in log-time order."""
+        connections = self._connections(topics)
+        if not connections:
+            return  # rosbags reads every connection when given none
+        yield from self.raw_messages(connections)
 
     def _parse(self, topic: str, parse, *args):
         """``parse(*args)`` of a message builder/parser, its errors named with the bag and topic."""
