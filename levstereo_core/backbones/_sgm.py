@@ -118,9 +118,10 @@ def channel_statistics(left, right):
     return mean, std, total_bad
 
 
-@kernel
-def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q_right_mirror):
+def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q_right_mirror, *, concurrent=True):
     """Map each channel to ``round(clip((v − offset_c)·scale_c, 0, levels))`` (uint8), left and mirrored right.
+
+    Memory-bound: the two halves of the rows go through :func:`~levstereo_core.worksharing.run_concurrently`.
 
     Args:
         left, right: (C, H, W) float32 stacks (finite).
@@ -128,10 +129,19 @@ def quantise_pair(left, right, offset, scale, levels, num_disparities, q_left, q
         levels: top quantisation level (≤ 255).
         q_left: (H, C, W) uint8 output. q_right_mirror: (H, C, W + D) uint8 output (padding set to 0).
     """
+    H = left.shape[1]
+    mid = H // 2
+    run_concurrently([partial(_quantise_rows, left, right, offset, scale, levels, num_disparities, q_left,
+                              q_right_mirror, y0, y1) for y0, y1 in ((0, mid), (mid, H))], use_helper=concurrent)
+
+
+@kernel
+def _quantise_rows(left, right, offset, scale, levels, num_disparities, q_left, q_right_mirror, y_begin, y_end):
+    """:func:`quantise_pair` of the rows ``y_begin … y_end − 1``."""
     C, H, W = left.shape
     top = np.float32(levels)
     zero = np.float32(0.0)
-    for y in range(H):
+    for y in range(y_begin, y_end):
         for c in range(C):
             o = np.float32(offset[c])
             s = np.float32(scale[c])

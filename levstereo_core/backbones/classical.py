@@ -35,11 +35,13 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from functools import partial
 from dataclasses import dataclass
 
 import numpy as np
 
 from levstereo_core.backbones import _sgm
+from levstereo_core.worksharing import run_concurrently
 from levstereo_core.config import ConfigError, from_mapping, param
 from levstereo_core import guided
 
@@ -209,7 +211,8 @@ class ClassicalBackbone:
         safe = np.where(spread > 0, spread, 1.0)
         scale = np.where(std > 0, levels / (2.0 * k * safe), 0.0)
         offset = np.where(std > 0, mean - k * safe, 0.0)
-        _sgm.quantise_pair(left, right, offset, scale, levels, self.max_disparity, ws.q_left, ws.q_right_mirror)
+        _sgm.quantise_pair(left, right, offset, scale, levels, self.max_disparity, ws.q_left, ws.q_right_mirror,
+                           concurrent=cfg.num_threads != 1)
         return levels
 
     def _cost_factor(self, ws: _Workspace, levels: int, truncation: int) -> float:
@@ -297,8 +300,8 @@ class ClassicalBackbone:
                 content_radius=max(1, cfg.content_radius // f), uniqueness_ratio=max(cfg.uniqueness_ratio, 10.0)))
         small_l = np.empty((C, h, w), np.float32)
         small_r = np.empty((C, h, w), np.float32)
-        _sgm.block_mean(left, f, small_l)
-        _sgm.block_mean(right, f, small_r)
+        run_concurrently([partial(_sgm.block_mean, left, f, small_l), partial(_sgm.block_mean, right, f, small_r)],
+                         use_helper=cfg.num_threads != 1)
         # the coarse pass is ~1/64 of the work: on the calling thread only
         coarse = self._coarse._match(small_l, small_r, None, 0, d_coarse, concurrent=False)
         # the leftmost columns are left out: where x < d the true match lies outside the right image, and
