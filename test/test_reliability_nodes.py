@@ -677,14 +677,19 @@ def test_lidar_node_restart(rig):
 def test_fusion_node_restart(rig):
     """fusion_node is killed mid-stream and started again: it serves again (with LiDAR) from the live streams."""
     old = rig.nodes[FUSION]
+    readers = {side: rig.pubs[side].get_subscription_count() for side in ("left", "right")}
     old.proc.kill()
     old.wait_exit(10)
     killed = time.time_ns()
-    # The new process gets the killed one's DDS participant id, hence its shared-memory port. Fast DDS then
-    # delivered none of the test's event packets to it over shared memory in about 1 run in 6 (camera infos and
-    # hints did arrive; 5 of 28 runs, before and after the request-queue change; 0 of 10 over UDP): a transport
-    # defect, documented in docs/reliability_nodes.md. The restarted node talks UDP, so this test checks the
-    # node's recovery, not that defect.
+    # A node started while the publishers' DDS still lists the killed one's readers can get the killed one's
+    # participant id (hence its ports) and then receive none of the event packets (seen over shared memory in
+    # 5 of 28 runs and over UDP in 1 of 11; camera infos and hints did arrive): a Fast DDS defect, documented in
+    # docs/reliability_nodes.md. The restart therefore waits until the publishers have dropped the dead readers
+    # (the lease runs out after about 20 s), as a supervisor's restart delay would (then 5 of 5 runs passed); this
+    # test checks the node's recovery.
+    deadline = time.monotonic() + 30.0
+    while any(rig.pubs[s].get_subscription_count() >= n for s, n in readers.items()) and time.monotonic() < deadline:
+        time.sleep(0.1)
     new = NodeProcess("fusion_node", DOMAIN, rig.log_dir / "restarted", node_name=FUSION, params=FUSION_PARAMS,
                       env={"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"})
     rig.nodes[FUSION] = new
