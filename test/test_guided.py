@@ -70,8 +70,10 @@ def test_numpy_and_torch_agree_and_modulate(rng):
     thints = torch.from_numpy(np.stack([hints, hints]))[:, None]
     tout = modulate_cost_volume(tvol, thints)
     assert tout.shape == (2, 16, 16, 24)
-    np.testing.assert_allclose(tout[0].numpy(), out, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(tout[1].numpy(), 2 * out, rtol=1e-5, atol=1e-6)
+    # float32 exp(−δ²/2c²) with c = 0.1 amplifies a rounding of δ (≈ 4e-6 at δ ≈ 40) by δ/c² ≤ 117 where the
+    # weight has not underflowed: torch's and numpy's exp may differ by up to ~5e-4 relative (seen: 9e-5)
+    np.testing.assert_allclose(tout[0].numpy(), out, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(tout[1].numpy(), 2 * out, rtol=1e-3, atol=1e-6)
     tw = guided_weights(16, thints, scale=3)
     assert tw.shape == (2, 16, 16, 24)
     assert vol.sum() == pytest.approx(float(np.asarray(vol).sum()))  # input unchanged
