@@ -72,6 +72,12 @@ def run_method(method: str, bag: Path, out: Path, domain: int, timeout_s: float)
         fusion = NodeProcess("fusion_node", domain, run_dir, params_files=[params])
         nodes.append(fusion)
         fusion.wait_for_log("ready to serve", 180)
+        # /disparity and /lidar/hints are volatile: the demo's subscriptions must know the nodes' publishers
+        # before the replay starts, or the first disparities never reach them
+        peer.wait_for_publishers("/disparity", 1, timeout=60)
+        peer.wait_for_publishers("/lidar/hints", 1, timeout=60)
+        peer.wait_for(lambda: peer.node.count_subscribers("/disparity") >= 2, 60,
+                      "the evaluator's and the demo's subscriptions on /disparity")
         t0 = time.monotonic()
         replay = NodeProcess("replay_node", domain, run_dir, params_files=[params], params={"replay.bag": str(bag)})
         rc = replay.wait_exit(timeout_s)
