@@ -44,7 +44,7 @@ fusion_node:
     warm_up: true
     # Python's thread switch interval (sys.setswitchinterval): short, so the executor thread taking packets never waits long behind the inference and ingest threads for the interpreter lock
     gil_switch_interval_ms: 0.5
-    # nice increment of the inference thread (and the numba threads it starts): > 0 favours ingestion when the CPU is short, at the cost of request latency (measured here: batched ingestion keeps up at 0, and 10 halves the served rate)
+    # nice increment of the inference thread (and the work-sharing helper thread it starts): > 0 favours ingestion when the CPU is short, at the cost of request latency (measured here: batched ingestion keeps up at 0, and 10 halves the served rate)
     inference_nice: 0
     # --- fusion.*: levstereo_core.pipeline.FusionConfig
     # fusion strategy (one of: none, bth, bth_single, vsh, guided, concat, guided_concat)

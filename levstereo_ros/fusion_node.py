@@ -105,8 +105,8 @@ class FusionNodeConfig:
     gil_switch_interval_ms: float = param(0.5, "Python's thread switch interval (sys.setswitchinterval): short, so "
                                           "the executor thread taking packets never waits long behind the "
                                           "inference and ingest threads for the interpreter lock")
-    inference_nice: int = param(0, "nice increment of the inference thread (and the numba threads it starts): > 0 "
-                                "favours ingestion when the CPU is short, at the cost of request latency "
+    inference_nice: int = param(0, "nice increment of the inference thread (and the work-sharing helper thread "
+                                "it starts): > 0 favours ingestion when the CPU is short, at the cost of request latency "
                                 "(measured here: batched ingestion keeps up at 0, and 10 halves the served rate)")
 
 
@@ -643,7 +643,8 @@ class FusionNode(Node):
             return decision
 
     def _work(self) -> None:
-        # Lower this thread's scheduling priority before it starts numba's worker pool (threads inherit it):
+        # Lower this thread's scheduling priority before the warm-up starts the work-sharing helper thread
+        # (levstereo_core.worksharing; threads inherit it):
         # when CPU is short, packets are ingested first and requests wait, never the other way round.
         if self.cfg.inference_nice > 0 and hasattr(os, "setpriority"):
             try:
