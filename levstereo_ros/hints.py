@@ -32,11 +32,13 @@ class HintsConfig:
 
 class HintError(ValueError):
     """A scan cannot be turned into hints; ``key`` names the reason for counters (no_calibration, no_extrinsic,
-    bad_cloud_layout), the message explains it."""
+    bad_cloud_layout), the message explains it; ``scope`` (e.g. the frame pair) separates throttled warnings of
+    one reason, so a new unknown frame is reported even right after another one."""
 
-    def __init__(self, message: str, key: str):
+    def __init__(self, message: str, key: str, scope: str = ""):
         super().__init__(message)
         self.key = key
+        self.scope = scope
 
 
 def parse_cloud_points(cloud: CloudFields) -> np.ndarray:
@@ -109,7 +111,7 @@ class HintProjector:
         if T is None:
             known = ", ".join(sorted(self.tf.frames())) or "none"
             raise HintError(f"no static transform from {source!r} to {target!r} on /tf_static yet (frames: {known}); "
-                            "set hints.T_cam_lidar to give it directly", "no_extrinsic")
+                            "set hints.T_cam_lidar to give it directly", "no_extrinsic", f"{source}->{target}")
         return rectified_extrinsic(T, self._left_info)
 
     def project(self, cloud: CloudFields):

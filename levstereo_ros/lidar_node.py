@@ -81,10 +81,12 @@ class LidarNode(Node):
         points = parse_cloud_points(cloud)
         project_scan(points, StereoCalibration.from_focal_baseline(64, 48, 50.0, 0.5), 0)
 
-    def _problem(self, key: str, text: str, amount: int = 1) -> None:
+    def _problem(self, key: str, text: str, amount: int = 1, scope: str = "") -> None:
+        """Count ``key`` and log ``text``, throttled per (key, scope)."""
         self.counters.add(key, amount)
-        if self.throttle(key):
-            suppressed = self.throttle.suppressed.pop(key, 0)
+        throttle_key = f"{key}:{scope}" if scope else key
+        if self.throttle(throttle_key):
+            suppressed = self.throttle.suppressed.pop(throttle_key, 0)
             self.get_logger().warning(text + (f" ({suppressed} similar suppressed)" if suppressed else ""))
 
     def _on_camera_info(self, side: str, msg: CameraInfo) -> None:
@@ -110,7 +112,7 @@ class LidarNode(Node):
             hints, n_total, n_bad = self.projector.project(cloud)
         except HintError as exc:
             self.counters.add("bad_clouds")
-            self._problem(f"scans_skipped_{exc.key}", f"scan skipped: {exc}")
+            self._problem(f"scans_skipped_{exc.key}", f"scan skipped: {exc}", scope=exc.scope)
             return
         if n_bad:
             self._problem("non_finite_points", f"scan has {n_bad} of {n_total} points with NaN/inf; dropped", n_bad)
