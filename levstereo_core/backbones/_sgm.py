@@ -331,8 +331,9 @@ def matching_cost(q_left, q_right_mirror, radius, truncation, factor, rows_per_b
     :func:`levstereo_core.worksharing.run_concurrently`).
     """
     H = cost.shape[0]
-    run_concurrently([partial(_cost_rows, q_left, q_right_mirror, radius, truncation, factor, y, min(H, y + rows_per_block),
-                              d_offset, cost) for y in range(0, H, rows_per_block)], use_helper=concurrent)
+    run_concurrently([partial(_cost_rows, q_left, q_right_mirror, radius, truncation, factor, y,
+                              min(H, y + rows_per_block), d_offset, cost) for y in range(0, H, rows_per_block)],
+                     use_helper=concurrent)
 
 
 @kernel

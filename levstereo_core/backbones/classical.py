@@ -197,7 +197,7 @@ class ClassicalBackbone:
         return self._workspace
 
     # ------------------------------------------------------------------------------------------- stages
-    def _quantise(self, left: np.ndarray, right: np.ndarray, ws: _Workspace) -> int:
+    def _quantise(self, left: np.ndarray, right: np.ndarray, ws: _Workspace, concurrent: bool) -> int:
         cfg = self.config
         C = left.shape[0]
         mean, std, nonfinite = _sgm.channel_statistics(left, right)
@@ -212,7 +212,7 @@ class ClassicalBackbone:
         scale = np.where(std > 0, levels / (2.0 * k * safe), 0.0)
         offset = np.where(std > 0, mean - k * safe, 0.0)
         _sgm.quantise_pair(left, right, offset, scale, levels, self.max_disparity, ws.q_left, ws.q_right_mirror,
-                           concurrent=cfg.num_threads != 1)
+                           concurrent=concurrent)
         return levels
 
     def _cost_factor(self, ws: _Workspace, levels: int, truncation: int) -> float:
@@ -238,7 +238,7 @@ class ClassicalBackbone:
         return max(cfg.mismatch_cost / (n_win * expected), 255.0 / worst)
 
     def _cost(self, ws: _Workspace, C: int, levels: int, d_offset: int, cost: np.ndarray,
-              concurrent: bool = True) -> None:
+              concurrent: bool) -> None:
         cfg = self.config
         r = cfg.window_radius
         trunc = max(1, int(round(cfg.truncation * levels)))
@@ -255,9 +255,10 @@ class ClassicalBackbone:
         C, H, W = left.shape
         with self._lock:
             ws = self._workspace_for(C, H, W)
-            levels = self._quantise(left, right, ws)
+            concurrent = self.config.num_threads != 1
+            levels = self._quantise(left, right, ws, concurrent)
             cost, _ = ws.volumes(self.max_disparity)
-            self._cost(ws, C, levels, 0, cost)
+            self._cost(ws, C, levels, 0, cost, concurrent)
             return cost.copy()
 
     def _guide(self, cost: np.ndarray, hints: np.ndarray, d_offset: int) -> np.ndarray:
@@ -327,13 +328,14 @@ class ClassicalBackbone:
     def _match(self, left: np.ndarray, right: np.ndarray, hints: np.ndarray | None, d_offset: int,
                count: int, *, concurrent: bool = True) -> np.ndarray:
         """Match the candidates ``d_offset … d_offset + count − 1`` (checked, contiguous float32 inputs);
-        ``concurrent``: the two big stages may use the helper thread (unless ``num_threads`` is 1)."""
+        ``concurrent``: quantisation and the two big stages may use the helper thread (unless ``num_threads``
+        is 1)."""
         cfg = self.config
         C, H, W = left.shape
         ws = self._workspace_for(C, H, W)
         cost, total = ws.volumes(count)
-        levels = self._quantise(left, right, ws)
         concurrent = concurrent and cfg.num_threads != 1
+        levels = self._quantise(left, right, ws, concurrent)
         self._cost(ws, C, levels, d_offset, cost, concurrent)
         _sgm.texture_map(ws.q_left, cfg.content_radius, ws.gradient, ws.texture)
         # 0: no content (invalid), 1: match with every test, 2: hinted (the hint vouches for the match)
