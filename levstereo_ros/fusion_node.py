@@ -297,13 +297,9 @@ class FusionNode(Node):
             if self.get_parameter("use_sim_time").value:
                 self._ros_timer = self.create_timer(1.0 / self.cfg.rate_hz, self._on_ros_timer, callback_group=misc)
             else:
-                self._thread_timers.append(ThreadTimer("request-timer", 1.0 / self.cfg.rate_hz, self._on_timer,
-                                                       on_missed=self._timer_missed("timer_ticks_missed", "request"),
-                                                       on_error=self._timer_error))
-        self._thread_timers.append(ThreadTimer("diagnostics-timer", self.cfg.diagnostics_period_s,
-                                               self._publish_diagnostics,
-                                               on_missed=self._timer_missed("diagnostics_ticks_missed", "diagnostics"),
-                                               on_error=self._timer_error))
+                self._add_thread_timer("request", 1.0 / self.cfg.rate_hz, self._on_timer, "timer_ticks_missed")
+        self._add_thread_timer("diagnostics", self.cfg.diagnostics_period_s, self._publish_diagnostics,
+                               "diagnostics_ticks_missed")
         threshold = Duration(nanoseconds=-max(1, self.cfg.time_jump_threshold_ns))
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=threshold, on_clock_change=False),
@@ -336,15 +332,16 @@ class FusionNode(Node):
         (percentile for voxel grids), exactly as offline evaluation does; changed ones are used as given."""
         return None if self.vsh_config == VSHConfig() else self.vsh_config
 
-    def _timer_missed(self, key: str, what: str):
-        period_ms = {"timer_ticks_missed": 1e3 / self.cfg.rate_hz if self.cfg.rate_hz > 0 else 0.0,
-                     "diagnostics_ticks_missed": self.cfg.diagnostics_period_s * 1e3}[key]
-
+    def _add_thread_timer(self, what: str, period_s: float, callback, missed_key: str) -> None:
+        """A steady-clock timer on a thread of its own (started with the node's threads); missed ticks are
+        counted under ``missed_key`` and logged."""
         def report(n: int, late_s: float) -> None:
-            self._problem(key, f"{what} timer: {n} tick(s) of {period_ms:.0f} ms missed (the callback came "
-                               f"{late_s * 1e3:.0f} ms late: the process is short of CPU or the callback is slow)", n)
+            self._problem(missed_key, f"{what} timer: {n} tick(s) of {period_s * 1e3:.0f} ms missed (the callback "
+                                      f"came {late_s * 1e3:.0f} ms late: the process is short of CPU or the "
+                                      f"callback is slow)", n)
 
-        return report
+        self._thread_timers.append(ThreadTimer(f"{what}-timer", period_s, callback, on_missed=report,
+                                               on_error=self._timer_error))
 
     def _timer_error(self, exc: BaseException) -> bool:
         """A thread timer's callback failed: stop quietly at shutdown, else count it and go on."""
