@@ -565,12 +565,6 @@ class SweepState:
 
 
 @kernel
-def _fresh(vec):
-    for d in range(1, vec.shape[0] - 1):
-        vec[d] = 0
-
-
-@kernel
 def _emit_pixel(total, y, x, scratch, second_half, d_offset, row, best_left, best_right, arg_right):
     """Store the path sum ``scratch[5, 1 … D]`` of pixel (y, x) of one sweep.
 

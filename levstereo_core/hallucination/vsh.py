@@ -145,12 +145,6 @@ def _range_pass(control, n_units, src_l, src_r, dst_l, dst_r, copy, lo_keys, hi_
     return done
 
 
-def _key_to_float(key) -> float:
-    k = np.array([key], dtype=np.int64).astype(np.int32)
-    bits = k ^ ((k >> np.int32(31)) & np.int32(0x7FFFFFFF))
-    return float(bits.view(np.float32)[0])
-
-
 @kernel
 def _gather_nonzero(src, out):
     """Copy the non-zero values of a 1-D float32 array into ``out``; returns how many."""
