@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Trains shipped lite models further: the first budget of scripts/train_models.sh was a few hundred steps per
-# model. For each representation of REPRESENTATIONS (default mdes), the baseline and the model retrained with BTH
-# continue from their shipped weights side by side (one process and one torch thread each): EPOCHS epochs (each
-# the whole set, 142 steps, or at most STEPS), cosine from LR, on the training recordings 100000-100029 of
-# train_models.sh (validation 100100-100101, the same as the shipped models'). Then scripts/ship_models.py --merge
-# replaces a shipped model only if its run's best validation 1PE is lower, and keeps every other model's
-# provenance.
+# model. Each model of MODELS (default: the mdes baseline and the mdes model retrained with BTH) continues from
+# shipped weights, all side by side (one process and one torch thread each): EPOCHS epochs (each the whole set,
+# 142 steps, or at most STEPS), cosine from LR, on the training recordings 100000-100029 of train_models.sh
+# (validation 100100-100101, the same as the shipped models'). A model is written NAME (it starts from its own
+# shipped weights) or NAME=INIT (it starts from the shipped model INIT, e.g. voxelgrid_baseline=mdes_baseline:
+# the two representations have 12 channels each). Then scripts/ship_models.py --merge replaces a shipped model
+# only if its run's best validation 1PE is lower, and keeps every other model's provenance.
 #
-#   bash scripts/finetune_models.sh          # OUT=out/finetune_models; rerun to resume after an interruption
+#   bash scripts/finetune_models.sh                                   # OUT=out/finetune_models; rerun to resume
+#   MODELS="mdes_vsh=mdes_baseline voxelgrid_baseline=mdes_baseline" bash scripts/finetune_models.sh
 #
 # Seeded like train_models.sh. Measured times are in docs/training.md.
 set -euo pipefail
@@ -15,7 +17,7 @@ cd "$(dirname "$0")/.."
 . scripts/env.sh
 OUT=${OUT:-out/finetune_models}
 DATA=${DATA:-$OUT/data}
-REPRESENTATIONS=${REPRESENTATIONS:-mdes}
+MODELS=${MODELS:-mdes_baseline mdes_bth}
 EPOCHS=${EPOCHS:-24}
 STEPS=${STEPS:-300}
 LR=${LR:-5e-4}
@@ -25,19 +27,20 @@ python scripts/make_training_data.py "$DATA" --seeds 100000:100030 --seeds 10010
 train=()
 for seed in $(seq 100000 100029); do train+=("$DATA/seed$seed"); done
 pids=()
-for rep in $REPRESENTATIONS; do
-  for fusion in none bth; do
-    name=${rep}_$([ "$fusion" = none ] && echo baseline || echo "$fusion")
-    out=$OUT/runs/$name resume=()
-    [ -f "$out/last.pth" ] && resume=(--resume)
-    echo "[finetune_models] $(date -u +%H:%M:%S) $name" >&2
-    python -m levstereo_core train "${train[@]}" --backbone lite --representation "$rep" --fusion "$fusion" \
-        --init-checkpoint "$SHIPPED/$name.pth" --epochs "$EPOCHS" --cycle-epochs "$EPOCHS" \
-        --max-steps-per-epoch "$STEPS" --lr "$LR" --crop 240x320 --batch-size 4 --threads 1 --workers 1 \
-        --no-progress --schedule-unit step --warmup-epochs 0.1 --keep-checkpoints 2 --log-every 20 --seed 43 \
-        --val "$DATA/seed100100" "$DATA/seed100101" --out "$out" "${resume[@]}" > "$OUT/$name.log" 2>&1 &
-    pids+=($!)
-  done
+for model in $MODELS; do
+  name=${model%%=*} init=${model#*=}
+  rep=${name%_*} variant=${name##*_}
+  fusion=$([ "$variant" = baseline ] && echo none || echo "$variant")
+  out=$OUT/runs/$name resume=() transfer=()
+  [ -f "$out/last.pth" ] && resume=(--resume)
+  [ "${init%_*}" != "$rep" ] && transfer=(--init-other-representation)
+  echo "[finetune_models] $(date -u +%H:%M:%S) $name from $init" >&2
+  python -m levstereo_core train "${train[@]}" --backbone lite --representation "$rep" --fusion "$fusion" \
+      --init-checkpoint "$SHIPPED/$init.pth" --epochs "$EPOCHS" --cycle-epochs "$EPOCHS" \
+      --max-steps-per-epoch "$STEPS" --lr "$LR" --crop 240x320 --batch-size 4 --threads 1 --workers 1 \
+      --no-progress --schedule-unit step --warmup-epochs 0.1 --keep-checkpoints 2 --log-every 20 --seed 43 \
+      --val "$DATA/seed100100" "$DATA/seed100101" --out "$out" "${transfer[@]}" "${resume[@]}" > "$OUT/$name.log" 2>&1 &
+  pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
-python scripts/ship_models.py "$OUT/runs" "$SHIPPED" --merge --command "bash scripts/finetune_models.sh"
+python scripts/ship_models.py "$OUT/runs" "$SHIPPED" --merge --command "MODELS=\"$MODELS\" bash scripts/finetune_models.sh"

@@ -74,6 +74,8 @@ class TrainConfig:
     max_steps_per_epoch: int = param(0, "stop an epoch after this many steps; 0 = the whole training set")
     log_every: int = param(10, "print the running loss every this many steps")
     init_checkpoint: str = param("", "start from these weights (e.g. a baseline .pth); empty = seeded init")
+    init_other_representation: bool = param(False, "accept initial weights trained on another representation with "
+                                            "the same input channel count (transfer, e.g. mdes → voxelgrid)")
 
     def __post_init__(self) -> None:
         for name, _typ, _default, _description, choices in field_specs(TrainConfig):

@@ -147,13 +147,16 @@ class Trainer:
     def _load_initial_weights(self, path) -> None:
         ckpt = load_checkpoint(path)
         self._check_network(ckpt)
-        if ckpt.representation is not None and ckpt.representation != self.config.representation:
-            raise CheckpointError(f"{path} was trained on {ckpt.representation!r}, not {self.config.representation!r}")
+        other = ckpt.representation is not None and ckpt.representation != self.config.representation
+        if other and not self.config.init_other_representation:
+            raise CheckpointError(f"{path} was trained on {ckpt.representation!r}, not {self.config.representation!r} "
+                                  "(--init-other-representation starts from it anyway when the channels match)")
         # A Concat run may start from a plain (baseline) checkpoint: its LiDAR branch then starts from the seeded init.
         ignore = (LIDAR_PREFIX,) if self.config.network_fusion in ("concat", "guided_concat") and not ckpt.lidar_input \
             else ()
         load_into(self.network, ckpt, ignore_missing_prefixes=ignore)
-        self.log(f"initial weights from {path}" + (" (LiDAR branch freshly initialised)" if ignore else ""))
+        self.log(f"initial weights from {path}" + (f" (trained on {ckpt.representation})" if other else "")
+                 + (" (LiDAR branch freshly initialised)" if ignore else ""))
 
     def _check_network(self, ckpt) -> None:
         network = (ckpt.levstereo or {}).get("network", "secff")
