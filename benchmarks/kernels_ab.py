@@ -1,13 +1,15 @@
-"""A/B timing of the hallucination and classical kernels: a baseline commit against this working tree, in ONE
+"""A/B timing of the hallucination kernels, the classical matcher and the lite network: a baseline commit against this working tree, in ONE
 process, the two versions called alternately on the same inputs (on a machine shared with other jobs, separate
 runs are not comparable; alternating calls see the same load).
 
 The baseline's ``worksharing``, ``_intrinsics``, ``hallucination.bth`` / ``vsh``, ``backbones._sgm`` and
-``backbones.classical`` are extracted with ``git archive`` into a temporary folder and imported under other names
+``backbones.classical`` and ``backbones.nn.lite_net`` are extracted with ``git archive`` into a temporary folder and imported under other names
 (their imports of each other rewritten); everything else comes from this tree. Prints, per row, the median and
 25th percentile of the wall time and the median process CPU time (all threads) in ms.
 
-    python benchmarks/kernels_ab.py --base main --rounds 40 --rows bth,vsh,pct,classical
+    python benchmarks/kernels_ab.py --base main --rounds 40 --rows bth,vsh,pct,classical,lite
+
+The lite row runs both versions of the network with the shipped MDES baseline weights under inference mode.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ MODULES = {
     "levstereo_core/fusion/vsh.py": "ab_vsh",
     "levstereo_core/backbones/_sgm.py": "ab_sgm",
     "levstereo_core/backbones/classical.py": "ab_classical",
+    "levstereo_core/backbones/nn/lite_net.py": "ab_lite_net",
 }
 REWRITES = [
     (r"^from levstereo_core import worksharing$", "import ab_worksharing as worksharing"),
@@ -102,6 +105,25 @@ def rows(which: list[str]):
             new_cl = new_classical.ClassicalBackbone(new_classical.ClassicalConfig(prune_range=prune))
             fns[f"classical MDES 480x640 D=192{tag}, base"] = lambda b=base_cl: b.predict(cl, cr)
             fns[f"classical MDES 480x640 D=192{tag}, new"] = lambda b=new_cl: b.predict(cl, cr)
+    if "lite" in which:
+        import ab_lite_net
+        import torch
+
+        from levstereo_core.backbones import make_backbone
+
+        new_net = make_backbone("lite", representation="mdes", weights="baseline").network.eval()
+        base_net = ab_lite_net.LiteStereoNet(new_net.in_channels, new_net.max_disparity)
+        base_net.load_state_dict(new_net.state_dict())
+        base_net.eval()
+        pair = synthetic_pair(np.random.default_rng(3), 480, 640, 192)
+        ll, lr = (torch.from_numpy(s)[None] for s in render_stacks(pair, "mdes"))
+
+        def forward(net):
+            with torch.inference_mode():
+                return net(ll, lr)
+
+        fns[f"lite MDES 480x640 forward (torch {torch.get_num_threads()} threads), base"] = lambda: forward(base_net)
+        fns[f"lite MDES 480x640 forward (torch {torch.get_num_threads()} threads), new"] = lambda: forward(new_net)
     return fns
 
 
@@ -109,7 +131,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--base", default="main", help="git ref of the baseline")
     parser.add_argument("--rounds", type=int, default=30)
-    parser.add_argument("--rows", default="bth,vsh,pct,classical")
+    parser.add_argument("--rows", default="bth,vsh,pct,classical,lite")
     args = parser.parse_args()
     sys.path.insert(0, ROOT)
     with tempfile.TemporaryDirectory() as folder:

@@ -49,6 +49,12 @@ def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1, relu: bool = 
     return nn.Sequential(*layers)
 
 
+def channels_last(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in channels-last layout. Every convolution input is: oneDNN's small-channel 3×3 kernels are faster on it
+    than on NCHW (docs/lite.md has the measurements), and concatenations and ``grid_sample`` return NCHW."""
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 def _zero_init(conv: nn.Conv2d) -> nn.Conv2d:
     """A head whose output starts at zero (residual heads: the identity at the start of training)."""
     nn.init.zeros_(conv.weight)
@@ -102,15 +108,15 @@ class FeatureTower(nn.Module):
         if last_channel_fixed:
             scales = torch.cat([scales, torch.ones_like(scales[:, :1])], dim=1)
         if torch.is_grad_enabled() or x.shape[0] > 4:
-            y = conv(x * scales.view(x.shape[0], -1, 1, 1))
+            y = conv(channels_last(x * scales.view(x.shape[0], -1, 1, 1)))
         else:
-            y = torch.cat([F.conv2d(x[i:i + 1], conv.weight * scales[i].view(1, -1, 1, 1), conv.bias,
-                                    conv.stride, conv.padding, conv.dilation) for i in range(x.shape[0])])
+            y = torch.cat([F.conv2d(channels_last(x[i:i + 1]), conv.weight * scales[i].view(1, -1, 1, 1),
+                                    conv.bias, conv.stride, conv.padding, conv.dilation) for i in range(x.shape[0])])
         return self.down2[1](y)
 
     def forward(self, left2: torch.Tensor, right2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Both views' 1/2 stems → batched (1/4 features, 1/8 features, 1/8 matching features)."""
-        x = torch.cat([left2, right2], dim=0).contiguous(memory_format=torch.channels_last)
+        x = channels_last(torch.cat([left2, right2], dim=0))
         f4 = self.res4(self.down4(x))
         f8 = self.res8b(self.res8a(self.down8(f4)))
         return f4, f8, self.match8(f8)
@@ -126,7 +132,7 @@ class CostAggregation(nn.Module):
         self.out = _zero_init(nn.Conv2d(channels, num_candidates, 3, padding=1))
 
     def forward(self, volume: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        return self.out(self.blocks(self.inp(torch.cat([volume, features], dim=1)))) + volume
+        return self.out(self.blocks(self.inp(channels_last(torch.cat([volume, features], dim=1))))) + volume
 
 
 def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
@@ -152,18 +158,25 @@ class Refinement(nn.Module):
 
     def forward(self, disparity4: torch.Tensor, left4: torch.Tensor, right4: torch.Tensor):
         warped = warp_right_to_left(right4, disparity4)
-        x = self.blocks(self.inp(torch.cat([left4, left4 - warped, disparity4.unsqueeze(1) / 8.0], dim=1)))
+        x = channels_last(torch.cat([left4, left4 - warped, disparity4.unsqueeze(1) / 8.0], dim=1))
+        x = self.blocks(self.inp(x))
         refined = F.relu(disparity4 + self.residual(x).squeeze(1))
         return refined, self.mask(x) * 0.25
 
 
 def convex_upsample(disparity: torch.Tensor, mask: torch.Tensor, factor: int) -> torch.Tensor:
-    """B×h×w disparity (own pixels) + B×(factor²·9)×h×w logits → B×(h·f)×(w·f) in full-resolution pixels."""
+    """B×h×w disparity (own pixels) + B×(9·factor²)×h×w logits → B×(h·f)×(w·f) in full-resolution pixels.
+
+    Channel ``k·f² + i·f + j`` of ``mask`` is the logit of neighbour ``k`` (3×3, row-major) for sub-pixel ``(i, j)``.
+    Per 1/f cell the ``f²`` outputs are one ``1×9 @ 9×f²`` product, which reads a channels-last mask (the layout
+    of the refinement's output) without a copy (docs/lite.md).
+    """
     b, h, w = disparity.shape
-    weights = torch.softmax(mask.view(b, 9, factor, factor, h, w), dim=1)
-    patches = F.unfold(disparity.unsqueeze(1) * factor, kernel_size=3, padding=1).view(b, 9, 1, 1, h, w)
-    up = (weights * patches).sum(dim=1)  # B×f×f×h×w
-    return up.permute(0, 3, 1, 4, 2).reshape(b, h * factor, w * factor)
+    logits = mask.permute(0, 2, 3, 1).reshape(b * h * w, 9, factor * factor)
+    weights = torch.softmax(logits, dim=1)
+    patches = F.unfold(disparity.unsqueeze(1) * factor, kernel_size=3, padding=1)  # B×9×(h·w)
+    up = torch.bmm(patches.transpose(1, 2).reshape(b * h * w, 1, 9), weights)  # (B·h·w)×1×f²
+    return up.view(b, h, w, factor, factor).permute(0, 1, 3, 2, 4).reshape(b, h * factor, w * factor)
 
 
 
