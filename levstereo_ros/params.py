@@ -20,11 +20,11 @@ from levstereo_core.config import ConfigError, field_specs, from_mapping, to_map
 
 try:  # rclpy is only needed to declare/read; the pure helpers below work without it (docs, yaml generation)
     from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-    from rclpy.exceptions import ParameterUninitializedException
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
     from rclpy.parameter import Parameter
 except ImportError:  # pragma: no cover - levstereo_ros always runs with rclpy
     ParameterDescriptor = ParameterType = Parameter = None  # type: ignore[assignment]
-    ParameterUninitializedException = Exception  # type: ignore[assignment,misc]
+    ParameterUninitializedException = InvalidParameterTypeException = Exception  # type: ignore[assignment,misc]
 
 
 def _strip_optional(typ: Any) -> tuple[Any, bool]:
@@ -130,13 +130,35 @@ def declare_config(node, prefix: str, config_type: type, overrides: dict[str, An
         )
         value = _ros_value(default)
         if value is None or (isinstance(value, list) and not value):
-            node.declare_parameter(_name(prefix, name), ros_type, descriptor)
+            _declare_typed(node, _name(prefix, name), ros_type, ros_type, descriptor)  # by type, no value
         else:
             if ros_type == Parameter.Type.DOUBLE and isinstance(value, int) and not isinstance(value, bool):
                 value = float(value)
             if ros_type == Parameter.Type.DOUBLE_ARRAY:
                 value = [float(v) for v in value]
-            node.declare_parameter(_name(prefix, name), value, descriptor)
+            _declare_typed(node, _name(prefix, name), value, ros_type, descriptor)
+
+
+def _declare_typed(node, name: str, value: Any, ros_type: "Parameter.Type", descriptor) -> None:
+    """Declare ``name`` with ``value`` (or a ``Parameter.Type``: by type only); an integer override of a double parameter (``-p rate_hz:=20``) is taken as that double,
+    any other override of the wrong type is a ConfigError naming the parameter and both types."""
+    try:
+        node.declare_parameter(name, value, descriptor)
+        return
+    except InvalidParameterTypeException:
+        # rclpy keeps the command line / yaml overrides only in this attribute; it has no public getter
+        override = getattr(node, "_parameter_overrides", {}).get(name)
+        if override is None:
+            raise
+    given = override.type_
+    if ros_type == Parameter.Type.DOUBLE and given == Parameter.Type.INTEGER:
+        coerced: Any = float(override.value)
+    elif ros_type == Parameter.Type.DOUBLE_ARRAY and given == Parameter.Type.INTEGER_ARRAY:
+        coerced = [float(v) for v in override.value]
+    else:
+        raise ConfigError(f"parameter {name}: expected {ros_type.name.lower()}, got {given.name.lower()} "
+                          f"{override.value!r}") from None
+    node.declare_parameter(name, coerced, descriptor, ignore_override=True)
 
 
 def read_config(node, prefix: str, config_type: type, overrides: dict[str, Any] | None = None, *,

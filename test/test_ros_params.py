@@ -75,6 +75,24 @@ def test_overrides_are_typed_and_checked(context):
         node.destroy_node()
 
 
+def test_integer_overrides_of_double_parameters_are_taken_and_other_type_mismatches_named(context):
+    from levstereo_ros.params import declare_and_read
+
+    node = _node(context, {"ex.ratio": 2, "ex.matrix": [1, 0]})  # what `-p ex.ratio:=2` gives
+    try:
+        cfg = declare_and_read(node, "ex", Example)
+        assert cfg == Example(ratio=2.0, matrix=(1.0, 0.0))
+        assert node.get_parameter("ex.ratio").type_.name == "DOUBLE"
+    finally:
+        node.destroy_node()
+    node = _node(context, {"ex.count": "seven"})
+    try:
+        with pytest.raises(ConfigError, match=r"parameter ex\.count: expected integer, got string 'seven'"):
+            declare_and_read(node, "ex", Example)
+    finally:
+        node.destroy_node()
+
+
 @pytest.mark.parametrize("node_name", ["fusion_node", "lidar_node", "replay_node", "evaluator_node"])
 def test_config_files_are_generated_from_the_dataclasses(node_name):
     from levstereo_ros.parameter_files import NODES, default_file_text
