@@ -8,12 +8,11 @@ exists is kept (reruns resume).
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from levstereo_core.data.bagio.writer import BagExistsError
 from levstereo_core.data.sim.cli import run
 from levstereo_core.training.scenes import training_scene
 
@@ -27,12 +26,10 @@ def _simulate(seed: int, out_dir: Path) -> str:
     bag = out_dir / f"seed{seed}"
     if (bag / "metadata.yaml").exists():
         return f"{bag}: exists"
-    partial = out_dir / f".seed{seed}.{os.getpid()}.partial"  # one per process: concurrent runs never share it
-    summary = run(training_scene(seed), partial, force=True)
-    if (bag / "metadata.yaml").exists():  # another run finished it meanwhile
-        shutil.rmtree(partial)
+    try:  # the writer fills a temporary folder and moves it into place when the bag is complete
+        summary = run(training_scene(seed), bag)
+    except BagExistsError:  # another run finished it meanwhile
         return f"{bag}: exists"
-    partial.rename(bag)
     return f"{bag}: {summary.get('seconds', 0):.0f} s"
 
 
