@@ -40,8 +40,9 @@ def test_every_model_is_shipped_with_its_provenance():
 @pytest.mark.usefixtures("single_torch_thread")
 @pytest.mark.parametrize("method", ["bth", "none"])
 def test_shipped_mdes_weights_on_the_sample_bag(method):
-    """The shipped weights are far better than untrained ones on frames of the sample bag. (They do not beat the
-    classical matcher yet: the README's learned-backbone results give the numbers.)"""
+    """The shipped weights are far better than untrained ones on frames of the sample bag, and their MAE is below
+    the classical matcher's (lite is dense; classical's invalid pixels count as 0). Their 1PE and 2PE are not
+    below classical's yet: the README's learned-backbone results give the numbers."""
     source = open_source(ROOT / "bags" / "sample")
     frames = select_frames(source.frames(0), (4, 12))  # the moving part before the static second
     base = replace(FusionConfig(), num_events=125_000)  # the paper's 500 000 at 640x480, scaled to 320x240
@@ -53,3 +54,5 @@ def test_shipped_mdes_weights_on_the_sample_bag(method):
     # trained at 640x480 (f = 580 px), the models meet the sample bag's half-size disparities here (f = 290 px)
     assert ours["2PE"] < reference["2PE"] - 10, (ours, reference)
     assert ours["MAE"] < 0.5 * reference["MAE"], (ours, reference)
+    classical, _, _ = evaluate_cell(source, frames, "mdes", method, make_backbone("classical"), base_config=base)
+    assert ours["MAE"] < 0.8 * classical["MAE"], (ours, classical)
