@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The whole recipe of the shipped lite weights (levstereo_core/models/lite/), in the order they were made:
+#   1. scripts/train_models.sh: every model with a first, short budget (baselines from seeded init, BTH / VSH
+#      fine-tuned from them);
+#   2. scripts/finetune_models.sh, four times: the mdes baseline and BTH models (24 epochs); the mdes VSH model
+#      from the mdes baseline, and the voxel-grid baseline from the mdes baseline (24 epochs: from seeded init
+#      the voxel-grid network learns nothing, docs/training.md); the voxel-grid BTH and VSH models from that
+#      baseline (16 epochs); the histogram baseline and BTH models (16 epochs).
+# Each finetune step replaces a shipped model only when its validation 1PE is lower (scripts/ship_models.py
+# --merge). Every step resumes when rerun. Measured times are in docs/training.md (about 4 h on 2 cores).
+#
+#   bash scripts/remake_models.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/train_models.sh
+bash scripts/finetune_models.sh
+MODELS="mdes_vsh=mdes_baseline voxelgrid_baseline=mdes_baseline" bash scripts/finetune_models.sh
+MODELS="voxelgrid_bth=voxelgrid_baseline voxelgrid_vsh=voxelgrid_baseline" EPOCHS=16 bash scripts/finetune_models.sh
+MODELS="histogram_baseline histogram_bth" EPOCHS=16 bash scripts/finetune_models.sh
