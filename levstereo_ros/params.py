@@ -140,8 +140,9 @@ def declare_config(node, prefix: str, config_type: type, overrides: dict[str, An
 
 
 def _declare_typed(node, name: str, value: Any, ros_type: "Parameter.Type", descriptor) -> None:
-    """Declare ``name`` with ``value`` (or a ``Parameter.Type``: by type only); an integer override of a double parameter (``-p rate_hz:=20``) is taken as that double,
-    any other override of the wrong type is a ConfigError naming the parameter and both types."""
+    """Declare ``name`` with ``value`` (or a ``Parameter.Type``: by type only). An integer override of a double
+    parameter (``-p rate_hz:=20``) is taken as that double; any other override of the wrong type is a ConfigError
+    naming the parameter and both types."""
     try:
         node.declare_parameter(name, value, descriptor)
         return
