@@ -1,11 +1,12 @@
-"""A/B timing of the hallucination kernels, the classical matcher and the lite network: a baseline commit against this working tree, in ONE
-process, the two versions called alternately on the same inputs (on a machine shared with other jobs, separate
-runs are not comparable; alternating calls see the same load).
+"""A/B timing of the hallucination kernels, the classical matcher and the lite network: a baseline commit against
+this working tree, in ONE process, the two versions called alternately on the same inputs (on a machine shared
+with other jobs, separate runs are not comparable; alternating calls see the same load).
 
-The baseline's ``worksharing``, ``_intrinsics``, ``hallucination.bth`` / ``vsh``, ``backbones._sgm`` and
-``backbones.classical`` and ``backbones.nn.lite_net`` are extracted with ``git archive`` into a temporary folder and imported under other names
-(their imports of each other rewritten); everything else comes from this tree. Prints, per row, the median and
-25th percentile of the wall time and the median process CPU time (all threads) in ms.
+The baseline's ``worksharing``, ``_intrinsics``, ``hallucination.bth`` / ``vsh``, ``backbones._sgm``,
+``backbones.classical`` and ``backbones.nn.lite_net`` are extracted with ``git archive`` into a temporary folder
+and imported under other names (their imports of each other rewritten); everything else comes from this tree.
+Prints, per row, the median and 25th percentile of the wall time and the median process CPU time (all threads)
+in ms.
 
     python benchmarks/kernels_ab.py --base main --rounds 40 --rows bth,vsh,pct,classical,lite
 

@@ -189,7 +189,8 @@ def test_training_lite_learns(tmp_path):
                 [source], tmp_path / "other", frame_range=(0, 12), log=None)
     # weights of another representation: refused, unless the transfer is asked for (same channel count)
     transfer = dict(backbone="lite", representation="voxelgrid", batch_size=2, crop_height=32, crop_width=64,
-                    num_events=4000, num_workers=0, max_disparity=48, init_checkpoint=str(tmp_path / "run" / "final.pth"))
+                    num_events=4000, num_workers=0, max_disparity=48,
+                    init_checkpoint=str(tmp_path / "run" / "final.pth"))
     with pytest.raises(CheckpointError, match="trained on 'mdes', not 'voxelgrid'.*--init-other-representation"):
         Trainer(TrainConfig(**transfer), [source], tmp_path / "voxel", frame_range=(0, 12), log=None)
     moved = Trainer(TrainConfig(**transfer, init_other_representation=True), [source], tmp_path / "voxel",

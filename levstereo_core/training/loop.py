@@ -149,8 +149,9 @@ class Trainer:
         self._check_network(ckpt)
         other = ckpt.representation is not None and ckpt.representation != self.config.representation
         if other and not self.config.init_other_representation:
-            raise CheckpointError(f"{path} was trained on {ckpt.representation!r}, not {self.config.representation!r} "
-                                  "(--init-other-representation starts from it anyway when the channels match)")
+            raise CheckpointError(f"{path} was trained on {ckpt.representation!r}, not "
+                                  f"{self.config.representation!r} (--init-other-representation starts from it "
+                                  "anyway when the channels match)")
         # A Concat run may start from a plain (baseline) checkpoint: its LiDAR branch then starts from the seeded init.
         ignore = (LIDAR_PREFIX,) if self.config.network_fusion in ("concat", "guided_concat") and not ckpt.lidar_input \
             else ()
