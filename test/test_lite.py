@@ -195,8 +195,9 @@ def test_training_lite_learns(tmp_path):
         Trainer(TrainConfig(**transfer), [source], tmp_path / "voxel", frame_range=(0, 12), log=None)
     moved = Trainer(TrainConfig(**transfer, init_other_representation=True), [source], tmp_path / "voxel",
                     frame_range=(0, 12), log=None)
+    moved_state = moved.backbone.network.state_dict()
     for name, value in trainer.backbone.network.state_dict().items():
-        torch.testing.assert_close(moved.backbone.network.state_dict()[name], value, rtol=0, atol=0)
+        torch.testing.assert_close(moved_state[name], value, rtol=0, atol=0)
 
 
 # --------------------------------------------------------------------------------------------- evaluation

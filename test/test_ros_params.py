@@ -1,6 +1,7 @@
 """ROS parameters generated from the core's config dataclasses, and the generated config/*.yaml files."""
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,62 +36,53 @@ def context():
     rclpy.try_shutdown(context=ctx)
 
 
+@contextmanager
 def _node(context, overrides: dict):
+    """A node with these parameter overrides, destroyed when the block ends."""
     import rclpy
     from rclpy.parameter import Parameter
 
     params = [Parameter(k, value=v) for k, v in overrides.items()]
-    return rclpy.create_node("params_test", context=context, parameter_overrides=params)
+    node = rclpy.create_node("params_test", context=context, parameter_overrides=params)
+    try:
+        yield node
+    finally:
+        node.destroy_node()
 
 
 def test_defaults_descriptions_and_read_back(context):
     from levstereo_ros.params import declare_and_read
 
-    node = _node(context, {})
-    try:
+    with _node(context, {}) as node:
         cfg = declare_and_read(node, "ex", Example)
         assert cfg == Example()
         desc = node.describe_parameter("ex.name")
         assert "a choice" in desc.description and "bth, none" in desc.description and desc.read_only
         assert node.describe_parameter("ex.matrix").type == 8  # PARAMETER_DOUBLE_ARRAY, declared without value
-    finally:
-        node.destroy_node()
 
 
 def test_overrides_are_typed_and_checked(context):
     from levstereo_ros.params import declare_and_read
 
-    node = _node(context, {"ex.count": 7, "ex.ratio": 2.5, "ex.name": "none", "ex.flag": False,
-                           "ex.sizes": [4, 5, 6], "ex.matrix": [1.0, 0.0]})
-    try:
+    with _node(context, {"ex.count": 7, "ex.ratio": 2.5, "ex.name": "none", "ex.flag": False,
+                         "ex.sizes": [4, 5, 6], "ex.matrix": [1.0, 0.0]}) as node:
         cfg = declare_and_read(node, "ex", Example)
         assert cfg == Example(count=7, ratio=2.5, name="none", flag=False, sizes=(4, 5, 6), matrix=(1.0, 0.0))
-    finally:
-        node.destroy_node()
-    node = _node(context, {"ex.name": "vsh"})
-    try:
+    with _node(context, {"ex.name": "vsh"}) as node:
         with pytest.raises(ConfigError, match=r"ex\.\*.*'vsh' is not one of"):
             declare_and_read(node, "ex", Example)
-    finally:
-        node.destroy_node()
 
 
 def test_integer_overrides_of_double_parameters_are_taken_and_other_type_mismatches_named(context):
     from levstereo_ros.params import declare_and_read
 
-    node = _node(context, {"ex.ratio": 2, "ex.matrix": [1, 0]})  # what `-p ex.ratio:=2` gives
-    try:
+    with _node(context, {"ex.ratio": 2, "ex.matrix": [1, 0]}) as node:  # what `-p ex.ratio:=2` gives
         cfg = declare_and_read(node, "ex", Example)
         assert cfg == Example(ratio=2.0, matrix=(1.0, 0.0))
         assert node.get_parameter("ex.ratio").type_.name == "DOUBLE"
-    finally:
-        node.destroy_node()
-    node = _node(context, {"ex.count": "seven"})
-    try:
+    with _node(context, {"ex.count": "seven"}) as node:
         with pytest.raises(ConfigError, match=r"parameter ex\.count: expected integer, got string 'seven'"):
             declare_and_read(node, "ex", Example)
-    finally:
-        node.destroy_node()
 
 
 @pytest.mark.parametrize("node_name", ["fusion_node", "lidar_node", "replay_node", "evaluator_node"])
@@ -141,13 +133,10 @@ def test_fusion_node_parameters_map_onto_the_core_configs(context):
     sections = dict((t, p) for p, t, *_ in fusion_sections())
     for config_type in (FusionConfig, HistoryConfig, BTHConfig, VSHConfig):
         assert config_type in sections
-    node = _node(context, {"fusion.method": "vsh", "fusion.num_events": 1234, "history.capacity": 99,
-                           "bth.num_slots": 6, "vsh.alpha": 0.25})
-    try:
+    with _node(context, {"fusion.method": "vsh", "fusion.num_events": 1234, "history.capacity": 99,
+                         "bth.num_slots": 6, "vsh.alpha": 0.25}) as node:
         configs = {t: declare_and_read(node, p, t) for t, p in sections.items()}
         assert configs[FusionConfig] == FusionConfig(method="vsh", num_events=1234)
         assert configs[HistoryConfig].capacity == 99
         assert configs[BTHConfig].num_slots == 6 and configs[VSHConfig].alpha == 0.25
         assert to_mapping(configs[VSHConfig])["patch_size"] == VSHConfig().patch_size
-    finally:
-        node.destroy_node()
