@@ -7,7 +7,9 @@
 #      the voxel-grid network learns nothing, docs/training.md); the voxel-grid BTH and VSH models from that
 #      baseline (16 epochs); the histogram baseline and BTH models (16 epochs).
 # Each finetune step replaces a shipped model only when its validation 1PE is lower (scripts/ship_models.py
-# --merge). Every step resumes when rerun. Measured times are in docs/training.md (about 4 h on 2 cores).
+# --merge). Every step resumes when rerun. Measured here, step by step (docs/training.md): simulation about
+# 25 min, train_models.sh 26 min, then the four finetune steps 35, 40, 24 and 18 min of wall time; about
+# 2 h 50 min in all on 2 cores.
 #
 #   bash scripts/remake_models.sh
 set -euo pipefail
