@@ -1,12 +1,16 @@
 """A/B timing of the hallucination kernels, the classical matcher and the lite network: a baseline commit against
-this working tree, in ONE process, the two versions called alternately on the same inputs (on a machine shared
-with other jobs, separate runs are not comparable; alternating calls see the same load).
+this working tree, the two versions called alternately on the same inputs in one process (on a machine shared
+with other jobs, separate runs are not comparable; alternating calls see the same load), base first in even
+rounds and new first in odd ones. The whole comparison runs twice, in two processes: one loads the baseline's
+kernels first, the other the working tree's. On this machine a kernel loaded first into a process ran 15-20 %
+faster than an identical copy loaded after it (docs/performance.md), so one process alone favours one side; the
+two orders cancel that, and the table shows both.
 
 The baseline's ``worksharing``, ``_intrinsics``, ``hallucination.bth`` / ``vsh``, ``backbones._sgm``,
 ``backbones.classical`` and ``backbones.nn.lite_net`` are extracted with ``git archive`` into a temporary folder
 and imported under other names (their imports of each other rewritten); everything else comes from this tree.
 Prints, per row, the median and 25th percentile of the wall time and the median process CPU time (all threads)
-in ms.
+in ms, each the mean of the two processes' values, and each process's wall median.
 
     python benchmarks/kernels_ab.py --base main --rounds 40 --rows bth,vsh,pct,classical,lite
 
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import os
 import re
 import subprocess
@@ -128,34 +133,59 @@ def rows(which: list[str]):
     return fns
 
 
+def measure(base: str, rounds: int, which: list[str], compile_first: str) -> dict:
+    """One process: both versions of every row, ``compile_first``'s kernels loaded first; per row the wall and
+    process CPU seconds of every round."""
+    sys.path.insert(0, ROOT)
+    with tempfile.TemporaryDirectory() as folder:
+        extract_baseline(base, folder)
+        sys.path.insert(0, folder)
+        fns = rows(which)
+        pairs = [list(fns)[i:i + 2] for i in range(0, len(fns), 2)]  # (base, new) of each row
+        for pair in pairs:  # compile (or load from numba's cache) and warm up, in the asked order
+            for k in pair if compile_first == "base" else pair[::-1]:
+                fns[k]()
+                fns[k]()
+        samples = {k: {"wall": [], "cpu": []} for k in fns}
+        for round_index in range(rounds):
+            for pair in pairs:
+                for k in pair if round_index % 2 == 0 else pair[::-1]:  # which one runs first alternates
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    fns[k]()
+                    samples[k]["wall"].append(time.perf_counter() - t0)
+                    samples[k]["cpu"].append(time.process_time() - c0)
+    return samples
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--base", default="main", help="git ref of the baseline")
-    parser.add_argument("--rounds", type=int, default=30)
+    parser.add_argument("--rounds", type=int, default=30, help="rounds per process (two processes)")
     parser.add_argument("--rows", default="bth,vsh,pct,classical,lite")
+    parser.add_argument("--compile-first", choices=("base", "new"), help=argparse.SUPPRESS)  # one child process
     args = parser.parse_args()
-    sys.path.insert(0, ROOT)
-    with tempfile.TemporaryDirectory() as folder:
-        extract_baseline(args.base, folder)
-        sys.path.insert(0, folder)
-        fns = rows(args.rows.split(","))
-        for f in fns.values():  # compile and warm up
-            f()
-            f()
-        wall = {k: [] for k in fns}
-        cpu = {k: [] for k in fns}
-        for _ in range(args.rounds):
-            for k, f in fns.items():
-                t0, c0 = time.perf_counter(), time.process_time()
-                f()
-                wall[k].append(time.perf_counter() - t0)
-                cpu[k].append(time.process_time() - c0)
-    print(f"baseline {args.base}, {args.rounds} rounds, load average {os.getloadavg()[0]:.1f}")
-    print("| row | wall median | wall p25 | process CPU median |\n|---|---:|---:|---:|")
-    for k in fns:
-        print(f"| {k} | {np.median(wall[k]) * 1e3:.2f} ms | {np.percentile(wall[k], 25) * 1e3:.2f} ms | "
-              f"{np.median(cpu[k]) * 1e3:.2f} ms |")
+    if args.compile_first:
+        json.dump(measure(args.base, args.rounds, args.rows.split(","), args.compile_first), sys.stdout)
+        return
+    by_order = {}
+    for first in ("base", "new"):
+        out = subprocess.run([sys.executable, os.path.abspath(__file__), "--base", args.base, "--rounds",
+                              str(args.rounds), "--rows", args.rows, "--compile-first", first],
+                             check=True, capture_output=True, text=True).stdout
+        by_order[first] = json.loads(out)
+    print(f"baseline {args.base}, {args.rounds} rounds in each of two processes, load average "
+          f"{os.getloadavg()[0]:.1f}")
+    print("| row | wall median | wall p25 | process CPU median | wall median, base loaded first | "
+          "wall median, new loaded first |\n|---|---:|---:|---:|---:|---:|")
 
+    def both(k: str, what: str, stat) -> float:  # the mean of the two processes' statistics, in ms
+        return 0.5e3 * (stat(by_order["base"][k][what]) + stat(by_order["new"][k][what]))
+
+    for k in by_order["base"]:
+        print(f"| {k} | {both(k, 'wall', np.median):.2f} ms | "
+              f"{both(k, 'wall', lambda v: np.percentile(v, 25)):.2f} ms | {both(k, 'cpu', np.median):.2f} ms | "
+              f"{np.median(by_order['base'][k]['wall']) * 1e3:.2f} ms | "
+              f"{np.median(by_order['new'][k]['wall']) * 1e3:.2f} ms |")
 
 if __name__ == "__main__":
     main()
