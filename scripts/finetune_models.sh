@@ -43,4 +43,8 @@ for model in $MODELS; do
   pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
-python scripts/ship_models.py "$OUT/runs" "$SHIPPED" --merge --command "MODELS=\"$MODELS\" bash scripts/finetune_models.sh"
+command="MODELS=\"$MODELS\""  # the command as run: the settings that change the weights, where not the default
+[ "$EPOCHS" != 24 ] && command+=" EPOCHS=$EPOCHS"
+[ "$STEPS" != 300 ] && command+=" STEPS=$STEPS"
+[ "$LR" != 5e-4 ] && command+=" LR=$LR"
+python scripts/ship_models.py "$OUT/runs" "$SHIPPED" --merge --command "$command bash scripts/finetune_models.sh"
