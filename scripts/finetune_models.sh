@@ -17,6 +17,7 @@ cd "$(dirname "$0")/.."
 . scripts/env.sh
 OUT=${OUT:-out/finetune_models}
 DATA=${DATA:-$OUT/data}
+mkdir -p "$OUT"
 MODELS=${MODELS:-mdes_baseline mdes_bth}
 EPOCHS=${EPOCHS:-24}
 STEPS=${STEPS:-300}
