@@ -5,11 +5,14 @@
 #   2. scripts/finetune_models.sh, four times: the mdes baseline and BTH models (24 epochs); the mdes VSH model
 #      from the mdes baseline, and the voxel-grid baseline from the mdes baseline (24 epochs: from seeded init
 #      the voxel-grid network learns nothing, docs/training.md); the voxel-grid BTH and VSH models from that
-#      baseline (16 epochs); the histogram baseline and BTH models (16 epochs).
+#      baseline (16 epochs); the histogram baseline and BTH models (16 epochs);
+#   3. three more times, into a second OUT (a model trained again starts a new run there instead of resuming its
+#      finished one): the histogram VSH model from the histogram baseline and the mdes BTH model (24 epochs); the
+#      voxel-grid BTH and VSH models (24 epochs); the mdes VSH and histogram BTH models (16 epochs).
 # Each finetune step replaces a shipped model only when its validation 1PE is lower (scripts/ship_models.py
 # --merge). Every step resumes when rerun. Measured here, step by step (docs/training.md): simulation about
-# 25 min, train_models.sh 26 min, then the four finetune steps 35, 40, 24 and 18 min of wall time; about
-# 2 h 50 min in all on 2 cores.
+# 25 min, train_models.sh 26 min, the first four finetune steps 35, 40, 24 and 18 min, the last three 38, 44 and
+# 24 min of wall time; about 4 h 35 min in all on 2 cores.
 #
 #   bash scripts/remake_models.sh
 set -euo pipefail
@@ -19,3 +22,7 @@ bash scripts/finetune_models.sh
 MODELS="mdes_vsh=mdes_baseline voxelgrid_baseline=mdes_baseline" bash scripts/finetune_models.sh
 MODELS="voxelgrid_bth=voxelgrid_baseline voxelgrid_vsh=voxelgrid_baseline" EPOCHS=16 bash scripts/finetune_models.sh
 MODELS="histogram_baseline histogram_bth" EPOCHS=16 bash scripts/finetune_models.sh
+again=(env OUT=out/finetune_models_round2 DATA=out/finetune_models/data)
+"${again[@]}" MODELS="histogram_vsh=histogram_baseline mdes_bth" bash scripts/finetune_models.sh
+"${again[@]}" MODELS="voxelgrid_bth voxelgrid_vsh" bash scripts/finetune_models.sh
+"${again[@]}" MODELS="mdes_vsh histogram_bth" EPOCHS=16 bash scripts/finetune_models.sh
