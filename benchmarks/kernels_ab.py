@@ -187,5 +187,6 @@ def main() -> None:
               f"{np.median(by_order['base'][k]['wall']) * 1e3:.2f} ms | "
               f"{np.median(by_order['new'][k]['wall']) * 1e3:.2f} ms |")
 
+
 if __name__ == "__main__":
     main()
