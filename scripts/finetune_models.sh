@@ -19,6 +19,10 @@ OUT=${OUT:-out/finetune_models}
 DATA=${DATA:-$OUT/data}
 mkdir -p "$OUT"
 MODELS=${MODELS:-mdes_baseline mdes_bth}
+command="MODELS=\"$MODELS\""  # the command as run, for the provenance: MODELS and the settings given to it
+for name in EPOCHS STEPS LR; do
+  if [ -n "${!name:-}" ]; then command+=" $name=${!name}"; fi
+done
 EPOCHS=${EPOCHS:-24}
 STEPS=${STEPS:-300}
 LR=${LR:-5e-4}
@@ -44,8 +48,4 @@ for model in $MODELS; do
   pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
-command="MODELS=\"$MODELS\""  # the command as run: the settings that change the weights, where not the default
-[ "$EPOCHS" != 24 ] && command+=" EPOCHS=$EPOCHS"
-[ "$STEPS" != 300 ] && command+=" STEPS=$STEPS"
-[ "$LR" != 5e-4 ] && command+=" LR=$LR"
 python scripts/ship_models.py "$OUT/runs" "$SHIPPED" --merge --command "$command bash scripts/finetune_models.sh"
