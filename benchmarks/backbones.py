@@ -333,15 +333,15 @@ def _stacks(frame: SimulatedFrame, representation: str, height: int, width: int)
             representations.build(representation, frame.right, height, width))
 
 
-def _lite_backbone(representation: str, max_disparity: int):
+def _lite_backbone(representation: str, max_disparity: int, compile: bool = False):
     """lite with its shipped baseline weights for ``representation``, untrained where none are shipped (the
-    timing does not depend on the weights)."""
+    timing does not depend on the weights); ``compile``: through torch.compile."""
     from levstereo_core.backbones import make_backbone
     from levstereo_core.backbones.lite import shipped_path
 
     shipped = shipped_path(representation, "baseline").is_file()
     return make_backbone("lite", representation=representation, max_disparity=max_disparity,
-                         weights="baseline" if shipped else "none", device="cpu")
+                         weights="baseline" if shipped else "none", device="cpu", compile=compile)
 
 
 def run(quick: bool = False) -> list[BenchResult]:
@@ -369,6 +369,12 @@ def run(quick: bool = False) -> list[BenchResult]:
     sgbm = make_sgbm(D)
     # the benchmark's concentration stacks are already reduced to one channel; lite takes the 12-channel MDES input
     lite = {rep: _lite_backbone(rep, D) for rep in reps if rep != "concentration"}
+    compiled, compile_s = {}, {}
+    for rep in ("mdes", "histogram"):
+        compiled[rep] = _lite_backbone(rep, D, compile=True)
+        t0 = time.perf_counter()
+        compiled[rep].prepare(H, W)
+        compile_s[rep] = time.perf_counter() - t0
     acc = {k: MetricsAccumulator() for k in ("classical", "sgbm", "lite")}
     acc_valid = {k: MetricsAccumulator(only_predicted=True) for k in ("classical", "sgbm", "lite")}
     density = {k: [] for k in ("classical", "sgbm", "lite")}
@@ -392,6 +398,7 @@ def run(quick: bool = False) -> list[BenchResult]:
                     "full": lambda: full_range.predict(left, right),
                     "sgbm": lambda: sgbm_predict(sgbm, gray_l, gray_r),
                     "lite": lambda: lite[rep].predict(left, right),
+                    "lite_compiled": lambda: compiled[rep].predict(left, right),
                 }, repeat)
                 for k, v in measured.items():
                     timings[(rep, k)] = v
@@ -420,6 +427,11 @@ def run(quick: bool = False) -> list[BenchResult]:
                                "ms", target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; target: <= 40 ms and "
                                f"faster than classical ({c[0]:.1f} ms in this run); weights "
                                f"{lite[rep].weights_path.name if lite[rep].weights_path else 'untrained'}"))
+        t = timings[(rep, "lite_compiled")]
+        state = "compiled" if compiled[rep].compiled else "compile FAILED, uncompiled"
+        out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.compile (torch.compile)", t[0], "ms",
+                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; {state}; compiling took "
+                               f"{compile_s[rep]:.1f} s before the timing"))
     for key, unit in (("1PE", "%"), ("2PE", "%"), ("MAE", "px")):
         out.append(BenchResult(f"classical {key} (official: invalid counts)", m["classical"][key], unit, note=where))
         out.append(BenchResult(f"SGBM {key} (official: invalid counts)", m["sgbm"][key], unit, note=where))

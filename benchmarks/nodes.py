@@ -40,6 +40,7 @@ def _run(scenario: str, quick: bool, timeout_s: float, params: dict | None = Non
 
 LITE_REALTIME = {"backbone": "lite", "rate_hz": 20.0}
 """The real-time target of the lite backbone: BTH with lite at a 20 Hz request rate (issue 12 §1)."""
+LITE_REALTIME_COMPILED = {**LITE_REALTIME, "lite.compile": True}
 
 
 def run(quick: bool) -> list[BenchResult]:
@@ -67,15 +68,16 @@ def run(quick: bool) -> list[BenchResult]:
     results.append(BenchResult("real-time replay: fusion_node CPU", rt["node_cpu_cores"], "cores",
                                note=f"served {rt['disparities']} requests; load average before the run "
                                     f"{load[0]:.1f} (other processes share the machine)"))
-    load = os.getloadavg()
-    lite = _run("realtime", quick, 900, LITE_REALTIME)
-    note = (f"lite + BTH, 2 x 5 Mev/s, 640x480, timer {LITE_REALTIME['rate_hz']:g} Hz for {lite['duration_s']:.0f} s, "
-            f"load average before the run {load[0]:.1f}")
-    results.append(BenchResult("real-time replay, lite: disparities served per second",
-                               lite["disparities"] / lite["duration_s"], "1/s", target=15.0, higher_is_better=True,
-                               note=note))
-    results.append(BenchResult("real-time replay, lite: request latency p99", lite["lag_p99_ms"], "ms",
-                               target=150.0, note=f"t_d to publish, {lite['disparities']} disparities"))
-    results.append(BenchResult("real-time replay, lite: packets lost", float(lite["packets_lost"]), "packets",
-                               note=f"of {2 * lite['packets_published_per_camera']} published"))
+    for label, params in (("lite", LITE_REALTIME), ("lite, lite.compile", LITE_REALTIME_COMPILED)):
+        load = os.getloadavg()
+        lite = _run("realtime", quick, 900, params)
+        note = (f"lite + BTH, 2 x 5 Mev/s, 640x480, timer {params['rate_hz']:g} Hz for {lite['duration_s']:.0f} s, "
+                f"load average before the run {load[0]:.1f}")
+        results.append(BenchResult(f"real-time replay, {label}: disparities served per second",
+                                   lite["disparities"] / lite["duration_s"], "1/s", target=15.0,
+                                   higher_is_better=True, note=note))
+        results.append(BenchResult(f"real-time replay, {label}: request latency p99", lite["lag_p99_ms"], "ms",
+                                   target=150.0, note=f"t_d to publish, {lite['disparities']} disparities"))
+        results.append(BenchResult(f"real-time replay, {label}: packets lost", float(lite["packets_lost"]),
+                                   "packets", note=f"of {2 * lite['packets_published_per_camera']} published"))
     return results

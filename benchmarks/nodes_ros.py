@@ -181,6 +181,8 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict |
     try:
         node.wait_for_log("ready to serve", 300)
         node.wait_for_log("calibration 640x480", 60)
+        if (extra_params or {}).get("backbone") == "lite":  # lite.compile compiles here: the replay starts after
+            node.wait_for_log("backbone prepared for 640x480", 300)
         offset = 123_000_000_000  # ROS time = sensor time + offset
         cpu0 = sum(proc.cpu_times()[:2])
         start = time.monotonic()

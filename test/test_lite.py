@@ -98,6 +98,34 @@ def test_inference_stem_with_folded_scales_equals_the_training_stem():
     torch.testing.assert_close(scales[0, 3], 1 / rms)
 
 
+def test_compiled_predict_equals_the_uncompiled_one():
+    left, right = _stacks(12, 24, 48)
+    eager = make_backbone("lite", representation="mdes", weights="baseline", device="cpu")
+    compiled = make_backbone("lite", representation="mdes", weights="baseline", device="cpu", compile=True)
+    compiled.prepare(24, 48)
+    assert compiled.compiled and compiled._compiled is not None
+    np.testing.assert_allclose(compiled.predict(left, right), eager.predict(left, right), atol=1e-4)
+
+
+def test_a_failed_compile_is_logged_and_predict_runs_uncompiled(monkeypatch, caplog):
+    def broken_compile(module, **kwargs):
+        def call(*args):
+            raise RuntimeError("no C++ compiler")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    left, right = _stacks(12, 16, 32)
+    backbone = make_backbone("lite", representation="mdes", weights="baseline", device="cpu", compile=True)
+    with caplog.at_level("WARNING", logger="levstereo.lite"):
+        disparity = backbone.predict(left, right)
+    assert not backbone.compiled and backbone.compile_failed
+    assert "no C++ compiler" in caplog.text and "uncompiled" in caplog.text
+    eager = make_backbone("lite", representation="mdes", weights="baseline", device="cpu")
+    np.testing.assert_array_equal(disparity, eager.predict(left, right))
+    with pytest.raises(ValueError, match="channels"):  # bad input still raises, compiled or not
+        backbone.predict(left[:3], right[:3])
+
+
 def test_convex_upsampling_of_a_constant_map_is_that_map_times_the_factor():
     disparity = torch.full((1, 5, 7), 3.0)
     mask = torch.randn(1, 16 * 9, 5, 7)

@@ -188,6 +188,34 @@ def test_threads_serve_requests_and_publish():
     assert not any(t.is_alive() for t in threading.enumerate() if t.name in ("inference", "ingest"))
 
 
+def test_the_backbone_is_prepared_once_per_size_on_the_inference_thread():
+    prepared = []
+
+    class PreparedClassical:
+        def __init__(self):
+            self.inner = make_backbone("classical", max_disparity=16)
+
+        def predict(self, *args):
+            return self.inner.predict(*args)
+
+        def prepare(self, height, width):
+            prepared.append((threading.current_thread().name, height, width))
+
+    server = _server("none")
+    server.set_plan(server._plan, PreparedClassical())
+    server.start()
+    try:
+        _calibrate(server)
+        deadline = time.monotonic() + 60
+        while not prepared:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        time.sleep(0.3)  # more turns of the inference loop: no second preparation
+    finally:
+        server.close()
+    assert prepared == [("inference", H, W)]
+
+
 def test_bad_packets_and_hint_images_are_counted_never_raised():
     server = _server()
     _calibrate(server)

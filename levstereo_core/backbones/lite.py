@@ -18,6 +18,7 @@ multiples of 8, run under ``torch.inference_mode()`` and cropped back to ``(H, W
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,7 @@ NETWORK_NAME = "lite"
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models" / "lite"
 """Shipped weights: ``<representation>_<variant>.pth`` and ``provenance.json`` (how each was made)."""
 SHIPPED_VARIANTS = ("baseline", "bth", "vsh")
+LOG = logging.getLogger("levstereo.lite")
 WEIGHT_CHOICES = ("auto",) + SHIPPED_VARIANTS + ("none",)
 
 
@@ -55,6 +57,9 @@ class LiteConfig:
     fusion: str = param("none", "LiDAR fusion inside the network", choices=LITE_FUSIONS)
     device: str = param("auto", "torch device: auto (CUDA when available), cpu, cuda or cuda:N")
     num_threads: int = param(0, "torch CPU threads (torch.set_num_threads, process-wide); 0 = leave as is")
+    compile: bool = param(False, "run predict through torch.compile (inductor: needs a C++ compiler on CPU, triton "
+                          "on CUDA); the first pair of each new size compiles (seconds), a failed compile logs a "
+                          "warning and predict runs the network uncompiled")
     guided_k: float = param(10.0, "Guided modulation peak k")
     guided_c: float = param(0.1, "Guided modulation width c (full-resolution pixels)")
     seed: int = param(0, "seed of the initial weights when weights = none")
@@ -133,6 +138,8 @@ class LiteBackbone:
         if self.checkpoint is not None:
             load_into(network, self.checkpoint)
         self.network = network.to(self.device).eval()
+        self._compiled: torch.nn.Module | None = None  # built at the first compiled predict
+        self.compile_failed = False
 
     @property
     def trained_with(self) -> str | None:
@@ -203,10 +210,41 @@ class LiteBackbone:
             was_training = self.network.training
             self.network.eval()
             try:
-                disparity = self.forward(left, right, hint_tensor)[-1][0, top:top + h, :w].float().cpu().numpy()
+                disparity = self._infer(left, right, hint_tensor)[0, top:top + h, :w].float().cpu().numpy()
             finally:
                 self.network.train(was_training)
         return valid_disparity(disparity)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether ``predict`` runs the compiled network (``compile`` set and no compile failure)."""
+        return self.config.compile and not self.compile_failed
+
+    def _infer(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None) -> torch.Tensor:
+        """The full-resolution disparity batch, through the compiled network when :attr:`compiled`."""
+        left, right = left.to(self.device), right.to(self.device)
+        hints = None if hints is None else hints.to(self.device)
+        if not self.compiled:
+            return self.network(left, right, hints)[-1]
+        if self._compiled is None:
+            # one graph per input size (dynamic=False): sizes are fixed per camera, and static shapes run faster
+            self._compiled = torch.compile(self.network, dynamic=False)
+        try:
+            return self._compiled(left, right, hints)[-1]
+        except Exception as exc:
+            disparity = self.network(left, right, hints)[-1]  # an error of the input itself raises here again
+            self.compile_failed = True
+            LOG.warning(f"torch.compile of the lite network failed, predict runs it uncompiled: {exc!r}")
+            return disparity
+
+    def prepare(self, height: int, width: int) -> None:
+        """Get ready for ``height × width`` pairs before the first one arrives: with ``compile`` set, one predict on
+        empty stacks compiles the network for that size (a no-op otherwise)."""
+        if not self.compiled:
+            return
+        empty = np.zeros((self.in_channels, height, width), np.float32)
+        hints = np.zeros((height, width), np.float32) if self.config.fusion != "none" else None
+        self.predict(empty, empty, hints)
 
 
 CONFIG_TYPE = LiteConfig

@@ -148,6 +148,7 @@ class FusionServer:
         self._overflow_reported = 0
         self._stop = threading.Event()
         self._ready = threading.Event()
+        self._prepared: tuple | None = None  # (backbone, height, width) the backbone was last prepared for
         self.latency_ms, self.inference_ms, self.lag_ms = RollingStats(), RollingStats(), RollingStats()
         self._last_served: dict = {}
         self._last_counts: dict = {}
@@ -482,6 +483,7 @@ class FusionServer:
         self._ready.set()
         self.log.info("ready to serve requests")
         while not self._stop.is_set():
+            self._prepare_backbone()
             decision = self._next_request()
             if decision is None:
                 continue
@@ -506,6 +508,25 @@ class FusionServer:
             self.log.warning(f"warm-up failed (requests will compile on first use): {exc!r}")
             return
         self.log.info(f"warm-up done in {time.perf_counter() - t0:.2f} s")
+
+    def _prepare_backbone(self) -> None:
+        """Let the backbone get ready for the calibrated size before the first request needs it (lite with
+        ``compile`` compiles its network here); on the inference thread, once per backbone and size."""
+        calib, backbone = self._calibration, self._backbone
+        prepare = getattr(backbone, "prepare", None)
+        if calib is None or prepare is None:
+            return
+        if self._prepared is not None and self._prepared[0] is backbone and self._prepared[1:] == (calib.height,
+                                                                                                    calib.width):
+            return
+        self._prepared = (backbone, calib.height, calib.width)
+        t0 = time.perf_counter()
+        try:
+            prepare(calib.height, calib.width)
+        except Exception as exc:
+            self.log.warning(f"preparing the backbone for {calib.width}x{calib.height} failed: {exc!r}")
+            return
+        self.log.info(f"backbone prepared for {calib.width}x{calib.height} in {time.perf_counter() - t0:.1f} s")
 
     # ------------------------------------------------------------------------------------------- serving
     def _check(self, t_d: int) -> Refusal | None:
