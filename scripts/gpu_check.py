@@ -10,6 +10,9 @@ Where CUDA is available, for every backbone (seeded untrained weights, copied fr
 2. ``predict`` on one 640×480 pair on both devices must agree within ``--atol-px``;
 3. ``predict`` time per 640×480 pair on CUDA (median of ``--repeat``);
 4. ``--steps`` Adam steps on CUDA on one synthetic batch (a constant 12 px shift): the loss must fall.
+5. lite only: the same pair through ``compile: true`` (torch.compile; triton on CUDA) must agree with the
+   uncompiled network within ``--atol-px``; its compile time and time per pair are reported. A failed compile is
+   reported as such (lite then runs uncompiled), not counted as a failure.
 
 Without CUDA it says so and exits 0. Exit status 1 when a check fails. :func:`compare_backbones` is the
 device-agnostic comparison (tested on cpu vs cpu in test/test_secff_gpu_check.py).
@@ -35,10 +38,10 @@ BACKBONES = ("secff", "lite")
 SHIFT_PX = 12  # the synthetic right view is the left one shifted by this many pixels: GT disparity 12
 
 
-def build(name: str, device: str, seed: int = 0, representation: str = "mdes"):
-    """An untrained, seeded backbone (lite: ``weights="none"``) on ``device``."""
+def build(name: str, device: str, seed: int = 0, representation: str = "mdes", **config):
+    """An untrained, seeded backbone (lite: ``weights="none"``) on ``device``; ``config``: more of its settings."""
     extra = {"weights": "none"} if name == "lite" else {}
-    return make_backbone(name, representation=representation, device=device, seed=seed, **extra)
+    return make_backbone(name, representation=representation, device=device, seed=seed, **extra, **config)
 
 
 def synthetic_batch(in_channels: int, height: int, width: int, batch: int, seed: int = 0):
@@ -118,6 +121,22 @@ def time_predict_ms(backbone, left: np.ndarray, right: np.ndarray, repeat: int =
     return 1e3 * statistics.median(times)
 
 
+def check_compiled_lite(eager, left: np.ndarray, right: np.ndarray, *, atol_px: float = 1e-2,
+                        repeat: int = 10) -> dict:
+    """lite with ``compile: true`` on ``eager``'s device and weights against ``eager`` on one pair: whether it
+    compiled (a failure falls back to the uncompiled network, which is reported, not an error), the largest
+    disparity difference and the compiled ``predict`` time."""
+    compiled = build("lite", str(eager.device), compile=True)
+    compiled.network.load_state_dict(eager.network.state_dict())
+    t0 = time.perf_counter()
+    compiled.prepare(*left.shape[-2:])
+    report = {"compile_s": time.perf_counter() - t0, "compiled": compiled.compiled}
+    report["max_abs_px"] = float(np.abs(compiled.predict(left, right) - eager.predict(left, right)).max())
+    report["predict_ms"] = time_predict_ms(compiled, left, right, repeat=repeat)
+    report["ok"] = report["max_abs_px"] <= atol_px
+    return report
+
+
 def train_steps(backbone, left, right, gt, steps: int = 5, lr: float = 1e-3) -> dict:
     """``steps`` Adam steps on one batch; returns the losses and the median step time (ms)."""
     optimizer = torch.optim.Adam(backbone.network.parameters(), lr=lr)
@@ -146,9 +165,12 @@ def check_backbone(name: str, device: str, args) -> dict:
     report = {"compare": compare_backbones(cpu, gpu, left, right, gt, atol_px=args.atol_px,
                                            predict_inputs=(full_l[0].numpy(), full_r[0].numpy()))}
     report["predict_ms_640x480"] = time_predict_ms(gpu, full_l[0].numpy(), full_r[0].numpy(), repeat=args.repeat)
+    if name == "lite":
+        report["compiled"] = check_compiled_lite(gpu, full_l[0].numpy(), full_r[0].numpy(), atol_px=args.atol_px,
+                                                 repeat=args.repeat)
     tl, tr, tg = synthetic_batch(cpu.in_channels, args.train_height, args.train_width, args.batch, seed=2)
     report["train"] = train_steps(gpu, tl, tr, tg, steps=args.steps)
-    report["ok"] = report["compare"]["ok"] and report["train"]["ok"]
+    report["ok"] = report["compare"]["ok"] and report["train"]["ok"] and report.get("compiled", {}).get("ok", True)
     return report
 
 
@@ -183,6 +205,11 @@ def main(argv=None) -> int:
               f"{r['predict_ms_640x480']:.1f} ms per pair on {reports['device']}; train steps "
               f"{['%.3g' % v for v in r['train']['losses']]} ({r['train']['step_ms']:.0f} ms/step) "
               f"-> {'OK' if r['ok'] else 'FAILED: ' + '; '.join(c['failures'])}", flush=True)
+        if "compiled" in r:
+            k = r["compiled"]
+            state = "compiled" if k["compiled"] else "compile FAILED, ran uncompiled"
+            print(f"{name} with compile: true: {state} in {k['compile_s']:.1f} s, {k['predict_ms']:.1f} ms per pair, "
+                  f"max |diff| to uncompiled {k['max_abs_px']:.3g} px -> {'OK' if k['ok'] else 'FAILED'}", flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(reports, indent=2))
     return 0 if all(reports[n]["ok"] for n in args.backbones) else 1

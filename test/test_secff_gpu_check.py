@@ -51,3 +51,11 @@ def test_training_steps_lower_the_loss_on_the_synthetic_batch(gpu_check):
     left, right, gt = gpu_check.synthetic_batch(backbone.in_channels, 48, 96, batch=2)
     result = gpu_check.train_steps(backbone, left, right, gt, steps=4, lr=2e-3)
     assert len(result["losses"]) == 4 and result["ok"], result["losses"]
+
+
+def test_the_compiled_lite_check_compares_with_the_uncompiled_network(gpu_check):
+    eager = gpu_check.build("lite", "cpu")
+    left, right, _ = gpu_check.synthetic_batch(eager.in_channels, 24, 48, batch=1)
+    report = gpu_check.check_compiled_lite(eager, left[0].numpy(), right[0].numpy(), repeat=2)
+    assert report["compiled"] and report["ok"] and report["max_abs_px"] <= 1e-3, report
+    assert report["predict_ms"] > 0
