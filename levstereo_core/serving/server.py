@@ -148,7 +148,7 @@ class FusionServer:
         self._overflow_reported = 0
         self._stop = threading.Event()
         self._ready = threading.Event()
-        self._prepared: tuple | None = None  # (backbone, height, width) the backbone was last prepared for
+        self._prepared: tuple | None = None  # (backbone, height, width) of the last preparation
         self.latency_ms, self.inference_ms, self.lag_ms = RollingStats(), RollingStats(), RollingStats()
         self._last_served: dict = {}
         self._last_counts: dict = {}
@@ -501,13 +501,8 @@ class FusionServer:
                 self.log.error(self.problem.reasons["inference_errors"])
 
     def warm_up(self) -> None:
-        t0 = time.perf_counter()
-        try:
-            warm_up_kernels(self._plan, self._backbone)
-        except Exception as exc:
-            self.log.warning(f"warm-up failed (requests will compile on first use): {exc!r}")
-            return
-        self.log.info(f"warm-up done in {time.perf_counter() - t0:.2f} s")
+        self._timed(lambda: warm_up_kernels(self._plan, self._backbone), "warm-up done",
+                    "warm-up failed (requests will compile on first use)")
 
     def _prepare_backbone(self) -> None:
         """Let the backbone get ready for the calibrated size before the first request needs it (lite with
@@ -520,13 +515,19 @@ class FusionServer:
                                                                                                     calib.width):
             return
         self._prepared = (backbone, calib.height, calib.width)
+        size = f"{calib.width}x{calib.height}"
+        self._timed(lambda: prepare(calib.height, calib.width), f"backbone prepared for {size}",
+                    f"preparing the backbone for {size} failed")
+
+    def _timed(self, run: Callable[[], object], done: str, failed: str) -> None:
+        """``run()``, then an info line ``done in S s``, or a warning ``failed: error`` (serving goes on)."""
         t0 = time.perf_counter()
         try:
-            prepare(calib.height, calib.width)
+            run()
         except Exception as exc:
-            self.log.warning(f"preparing the backbone for {calib.width}x{calib.height} failed: {exc!r}")
+            self.log.warning(f"{failed}: {exc!r}")
             return
-        self.log.info(f"backbone prepared for {calib.width}x{calib.height} in {time.perf_counter() - t0:.1f} s")
+        self.log.info(f"{done} in {time.perf_counter() - t0:.2f} s")
 
     # ------------------------------------------------------------------------------------------- serving
     def _check(self, t_d: int) -> Refusal | None:
