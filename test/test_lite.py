@@ -265,3 +265,13 @@ def test_eval_gives_the_pretrained_and_the_retrained_tables(tmp_path, capsys):
     assert main(["eval", str(bag), "--backbone", "secff", "--protocol", "retrained", "--representations", "mdes",
                  "--no-progress", "--out", str(tmp_path / "x")]) == 2
     assert "no baseline weights for mdes" in capsys.readouterr().err
+
+
+def test_the_error_analysis_counts_missing_predictions_and_combines_where_the_two_agree():
+    from benchmarks.lite_errors import absolute_errors, combine
+
+    gt = np.array([[10.0, 10.0, 0.0, 20.0]], np.float32)
+    lite = np.array([[11.5, 9.8, 5.0, 20.0]], np.float32)
+    classical = np.array([[10.2, 0.0, 5.0, 26.0]], np.float32)
+    np.testing.assert_allclose(absolute_errors(classical, gt), [0.2, np.inf, 6.0], rtol=1e-6)
+    np.testing.assert_allclose(combine(lite, classical, 2.0), [[10.2, 9.8, 5.0, 20.0]])
