@@ -14,6 +14,8 @@ are simulator-trained (docs/training.md says how they were made and how to train
 
 Inference (:meth:`LiteBackbone.predict`): ``(C, H, W)`` float32 stacks are zero-padded on the top and right to
 multiples of 8, run under ``torch.inference_mode()`` and cropped back to ``(H, W)`` float32 (0 = invalid).
+With ``compile`` set it runs through ``torch.compile``, compiled once per input size (:meth:`LiteBackbone.prepare`
+does it ahead of the first pair); a failed compile is logged and the network runs uncompiled.
 """
 from __future__ import annotations
 
@@ -238,13 +240,15 @@ class LiteBackbone:
             return disparity
 
     def prepare(self, height: int, width: int) -> None:
-        """Get ready for ``height × width`` pairs before the first one arrives: with ``compile`` set, one predict on
-        empty stacks compiles the network for that size (a no-op otherwise)."""
+        """Get ready for ``height × width`` pairs before the first one arrives: with ``compile`` set, a predict on
+        empty stacks compiles the network for that size, with and without hints when the network takes them (a
+        request without a scan has none); a no-op otherwise."""
         if not self.compiled:
             return
         empty = np.zeros((self.in_channels, height, width), np.float32)
-        hints = np.zeros((height, width), np.float32) if self.config.fusion != "none" else None
-        self.predict(empty, empty, hints)
+        self.predict(empty, empty)
+        if self.config.fusion != "none":
+            self.predict(empty, empty, np.zeros((height, width), np.float32))
 
 
 CONFIG_TYPE = LiteConfig
