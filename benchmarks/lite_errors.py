@@ -66,7 +66,8 @@ def main() -> None:
         if len(lite) != len(classical):
             raise SystemExit(f"lite + {method} served {len(lite)} frames, classical {len(classical)}")
         e_lite = np.concatenate([absolute_errors(d, g) for d, g in lite])
-        print(f"lite {backbone.weights_path.name} + {method}: {shares(e_lite)}")
+        print(f"lite {backbone.weights_path.name} + {method}: {shares(e_lite)}; no prediction "
+              f"{100 * np.mean(np.isinf(e_lite)):.2f} %")
         off = (e_lite > 1) & (e_lite <= 2)
         print(f"  where lite is off by (1, 2] px, classical is within 1 px at "
               f"{100 * np.mean(e_classical[off] <= 1):.1f} % and has no prediction at "
