@@ -16,6 +16,7 @@ import argparse
 import numpy as np
 
 from levstereo_core.backbones import make_backbone
+from levstereo_core.evaluation.metrics import valid_gt_mask
 from levstereo_core.evaluation.runner import evaluate_cell
 from levstereo_core.evaluation.sources import open_source
 from levstereo_core.pipeline import FusionConfig
@@ -25,8 +26,7 @@ BANDS_PX = (1.0, 2.0, 3.0)
 
 def absolute_errors(disparity: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """|prediction − GT| over the valid GT pixels, ``inf`` where there is no prediction (0)."""
-    valid = np.isfinite(gt) & (gt > 0)
-    return np.where(disparity > 0, np.abs(disparity - gt), np.inf)[valid]
+    return np.where(disparity > 0, np.abs(disparity - gt), np.inf)[valid_gt_mask(gt)]
 
 
 def combine(lite: np.ndarray, classical: np.ndarray, agree_px: float) -> np.ndarray:

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-__all__ = ["METRIC_NAMES", "disparity_errors", "prediction_density", "MetricsAccumulator"]
+__all__ = ["METRIC_NAMES", "disparity_errors", "prediction_density", "valid_gt_mask", "MetricsAccumulator"]
 
 METRIC_NAMES: tuple[str, ...] = ("1PE", "2PE", "3PE", "MAE", "RMSE")
 """The keys of every metrics dict, in print order."""
@@ -46,7 +46,8 @@ def _check_pair(pred, gt) -> tuple[np.ndarray, np.ndarray]:
     return pred, gt
 
 
-def _gt_mask(gt: np.ndarray, max_disparity: float | None) -> np.ndarray:
+def valid_gt_mask(gt: np.ndarray, max_disparity: float | None = None) -> np.ndarray:
+    """The pixels a ground truth scores: finite and ``> 0`` (and ``< max_disparity`` when given)."""
     mask = np.isfinite(gt) & (gt > 0)
     if max_disparity is not None:
         if not max_disparity > 0:
@@ -69,7 +70,7 @@ def disparity_errors(pred, gt, *, max_disparity: float | None = None, only_predi
         scored (such an image is skipped by :class:`MetricsAccumulator`).
     """
     pred, gt = _check_pair(pred, gt)
-    mask = _gt_mask(gt, max_disparity)
+    mask = valid_gt_mask(gt, max_disparity)
     p = np.where(np.isfinite(pred), pred, 0).astype(np.float64)
     if only_predicted:
         mask &= p > 0
@@ -89,7 +90,7 @@ def prediction_density(pred, gt=None) -> float:
     valid = np.isfinite(pred) & (pred > 0)
     if gt is not None:
         pred, gt = _check_pair(pred, gt)
-        mask = _gt_mask(gt, None)
+        mask = valid_gt_mask(gt)
         n = int(np.count_nonzero(mask))
         return math.nan if n == 0 else 100.0 * float(np.count_nonzero(valid & mask)) / n
     return 100.0 * float(np.count_nonzero(valid)) / max(valid.size, 1)
