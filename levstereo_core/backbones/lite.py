@@ -175,7 +175,7 @@ class LiteBackbone:
         run this wrapper of :attr:`network` instead (DistributedDataParallel in training)."""
         left, right = left.to(self.device), right.to(self.device)
         hints = None if hints is None else hints.to(self.device)
-        return (module or self.network)(left, right, hints)
+        return (self.network if module is None else module)(left, right, hints)
 
     def parameter_groups(self, learning_rate: float) -> list[dict]:
         return [{"params": list(self.network.parameters()), "lr": learning_rate}]
@@ -224,17 +224,15 @@ class LiteBackbone:
 
     def _infer(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None) -> torch.Tensor:
         """The full-resolution disparity batch, through the compiled network when :attr:`compiled`."""
-        left, right = left.to(self.device), right.to(self.device)
-        hints = None if hints is None else hints.to(self.device)
         if not self.compiled:
-            return self.network(left, right, hints)[-1]
+            return self.forward(left, right, hints)[-1]
         if self._compiled is None:
             # one graph per input size (dynamic=False): sizes are fixed per camera, and static shapes run faster
             self._compiled = torch.compile(self.network, dynamic=False)
         try:
-            return self._compiled(left, right, hints)[-1]
+            return self.forward(left, right, hints, module=self._compiled)[-1]
         except Exception as exc:
-            disparity = self.network(left, right, hints)[-1]  # an error of the input itself raises here again
+            disparity = self.forward(left, right, hints)[-1]  # an error of the input itself raises here again
             self.compile_failed = True
             LOG.warning(f"torch.compile of the lite network failed, predict runs it uncompiled: {exc!r}")
             return disparity

@@ -210,7 +210,7 @@ class SECFFBackbone:
         left, right = left.to(self.device), right.to(self.device)
         hints = None if hints is None else hints.to(self.device)
         concentrated = self.network.uses_concentration and left.dim() == 4 and left.shape[1] == 1 != self.in_channels
-        return (module or self.network)(left, right, hints, concentrated=concentrated)
+        return (self.network if module is None else module)(left, right, hints, concentrated=concentrated)
 
     def train(self, mode: bool = True) -> "SECFFBackbone":
         self.network.train(mode)
