@@ -509,10 +509,7 @@ class FusionServer:
         ``compile`` compiles its network here); on the inference thread, once per backbone and size."""
         calib, backbone = self._calibration, self._backbone
         prepare = getattr(backbone, "prepare", None)
-        if calib is None or prepare is None:
-            return
-        if self._prepared is not None and self._prepared[0] is backbone and self._prepared[1:] == (calib.height,
-                                                                                                    calib.width):
+        if calib is None or prepare is None or self._prepared == (backbone, calib.height, calib.width):
             return
         self._prepared = (backbone, calib.height, calib.width)
         size = f"{calib.width}x{calib.height}"
