@@ -11,6 +11,8 @@
 #   bash scripts/finetune_models.sh                                   # OUT=out/finetune_models; rerun to resume
 #   MODELS="mdes_vsh=mdes_baseline voxelgrid_baseline=mdes_baseline" bash scripts/finetune_models.sh
 #
+# SHIP=final ships every run's final weights (scripts/ship_models.py --final) instead of its best validation epoch,
+# replacing the shipped model.
 # Seeded like train_models.sh. Measured times are in docs/training.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,7 +22,7 @@ DATA=${DATA:-$OUT/data}
 mkdir -p "$OUT"
 MODELS=${MODELS:-mdes_baseline mdes_bth}
 command="MODELS=\"$MODELS\""  # the command as run, for the provenance: MODELS and the settings given to it
-for name in EPOCHS STEPS LR; do
+for name in EPOCHS STEPS LR SHIP; do
   if [ -n "${!name:-}" ]; then command+=" $name=${!name}"; fi
 done
 EPOCHS=${EPOCHS:-24}
@@ -48,4 +50,5 @@ for model in $MODELS; do
   pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
-python scripts/ship_models.py "$OUT/runs" "$SHIPPED" --merge --command "$command bash scripts/finetune_models.sh"
+ship=(); [ "${SHIP:-best}" = final ] && ship=(--final)
+python scripts/ship_models.py "$OUT/runs" "$SHIPPED" --merge "${ship[@]}" --command "$command bash scripts/finetune_models.sh"

@@ -9,11 +9,14 @@
 #   3. three more times, into a second OUT (a model trained again starts a new run there instead of resuming its
 #      finished one): the histogram VSH model from the histogram baseline and the mdes BTH model (24 epochs); the
 #      voxel-grid BTH and VSH models (24 epochs); the mdes VSH and histogram BTH models (16 epochs);
-#   4. once more, into a third OUT: the mdes BTH and VSH models (32 epochs).
-# Each finetune step replaces a shipped model only when its validation 1PE is lower (scripts/ship_models.py
-# --merge). Every step resumes when rerun. Measured here, step by step (docs/training.md): simulation about
-# 25 min, train_models.sh 26 min, the first four finetune steps 35, 40, 24 and 18 min, the next three 38, 44 and
-# 24 min, the last one 65 min of wall time; about 5 h 40 min in all on 2 cores.
+#   4. once more, into a third OUT: the mdes BTH and VSH models (32 epochs);
+#   5. into a fourth OUT: the mdes BTH and VSH models (12 epochs), shipping their final weights (SHIP=final);
+#   6. into a fifth OUT: the histogram VSH and BTH models (24 epochs), shipping their final weights.
+# Steps 2-4 replace a shipped model only when its validation 1PE is lower (scripts/ship_models.py --merge), steps 5
+# and 6 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
+# when rerun. Measured here, step by step (docs/training.md): simulation about 25 min, train_models.sh 26 min, the
+# first four finetune steps 35, 40, 24 and 18 min, the next three 38, 44 and 24 min, then 65, 19 and ROUND5 min of
+# wall time; about TOTAL in all on 2 cores.
 #
 #   bash scripts/remake_models.sh
 set -euo pipefail
@@ -29,3 +32,7 @@ again=(env OUT=out/finetune_models_round2 DATA=out/finetune_models/data)
 "${again[@]}" MODELS="mdes_vsh histogram_bth" EPOCHS=16 bash scripts/finetune_models.sh
 round3=(env OUT=out/finetune_models_round3 DATA=out/finetune_models/data)
 "${round3[@]}" MODELS="mdes_bth mdes_vsh" EPOCHS=32 bash scripts/finetune_models.sh
+round4=(env OUT=out/finetune_models_round4 DATA=out/finetune_models/data SHIP=final)
+"${round4[@]}" MODELS="mdes_bth mdes_vsh" EPOCHS=12 bash scripts/finetune_models.sh
+round5=(env OUT=out/finetune_models_round5 DATA=out/finetune_models/data SHIP=final)
+"${round5[@]}" MODELS="histogram_vsh histogram_bth" EPOCHS=24 bash scripts/finetune_models.sh

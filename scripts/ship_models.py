@@ -1,14 +1,19 @@
 """Copy the trained lite runs into the repository with their provenance.
 
-    python scripts/ship_models.py RUNS_DIR levstereo_core/models/lite [--merge] [--command TEXT]
+    python scripts/ship_models.py RUNS_DIR levstereo_core/models/lite [--merge] [--final] [--command TEXT]
 
-For every ``RUNS_DIR/<representation>_<variant>/best.pth`` it writes ``<representation>_<variant>.pth`` (weights
+For every ``RUNS_DIR/<representation>_<variant>/best.pth`` (``--final``: ``final.pth``) it writes ``<representation>_<variant>.pth`` (weights
 only, no optimizer state) and one ``provenance.json``: per model the data (recordings and simulator seeds), the
 training settings, the commit the code was at, the validation metrics of every epoch and of the shipped epoch.
 
 ``--merge`` keeps the existing ``provenance.json`` and replaces a model only when its run's best validation 1PE is
 lower than the shipped one's (on the same validation recordings); each replaced entry records its own commit and
 ``--command``.
+
+``--final`` ships each run's final weights, the end of its learning-rate schedule, instead of the epoch with the
+lowest validation 1PE, and with ``--merge`` replaces the shipped model whatever its validation 1PE. On the 38
+validation frames of the shipped models the 1PE moves by up to 2 points between the last epochs, where the
+learning rate is near zero, so picking the lowest one mostly picks noise (docs/training.md).
 """
 from __future__ import annotations
 
@@ -40,6 +45,7 @@ def main() -> int:
     parser.add_argument("runs", type=Path)
     parser.add_argument("target", type=Path)
     parser.add_argument("--merge", action="store_true")
+    parser.add_argument("--final", action="store_true", help="ship final.pth instead of the best validation epoch")
     parser.add_argument("--command", default="bash scripts/train_models.sh")
     args = parser.parse_args()
     runs, target = args.runs, args.target
@@ -49,19 +55,26 @@ def main() -> int:
         provenance = json.loads(shipped.read_text())
     else:
         provenance = {"commit": _commit(), "command": args.command, "models": {}}
-    for run in sorted(p for p in runs.iterdir() if (p / "best.pth").is_file()):
+    weights = "final.pth" if args.final else "best.pth"
+    for run in sorted(p for p in runs.iterdir() if (p / weights).is_file()):
         config = json.loads((run / "config.json").read_text())
         summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else {}
         epochs = summary.get("epochs", [])
-        best = min((e for e in epochs if e.get("validation") and e["epoch"] > 0),
-                   key=lambda e: e["validation"]["1PE"], default=None)
+        validated = [e for e in epochs if e.get("validation") and e["epoch"] > 0]
+        if args.final:
+            best = max(validated, key=lambda e: e["epoch"], default=None)
+            if best is not None and best["epoch"] != max(e["epoch"] for e in epochs):
+                raise SystemExit(f"{run.name}: the final epoch was not validated; ship it with its validation")
+        else:
+            best = min(validated, key=lambda e: e["validation"]["1PE"], default=None)
         old = provenance["models"].get(run.name) if args.merge else None
-        if old is not None and (best is None or (old.get("validation") and old["validation"]["1PE"] <=
-                                                 best["validation"]["1PE"])):
+        if old is not None and not args.final and (best is None or (old.get("validation") and
+                                                                    old["validation"]["1PE"] <=
+                                                                    best["validation"]["1PE"])):
             print(f"{run.name}: kept the shipped model (validation 1PE {old['validation']['1PE']:.2f}; this run: "
                   f"{best['validation']['1PE'] if best else 'none':.5})")
             continue
-        shutil.copyfile(run / "best.pth", target / f"{run.name}.pth")
+        shutil.copyfile(run / weights, target / f"{run.name}.pth")
         settings = config["config"]
         provenance["models"][run.name] = {
             "file": f"{run.name}.pth",
@@ -75,6 +88,7 @@ def main() -> int:
             "settings": settings,
             "torch": config.get("torch"),
             "shipped_epoch": best["epoch"] if best else None,
+            "selection": "final epoch" if args.final else "lowest validation 1PE",
             "validation": best["validation"] if best else None,
             "validation_per_epoch": {e["epoch"]: e["validation"] for e in epochs if e.get("validation")},
             "train_seconds": sum(e.get("seconds", 0.0) for e in epochs),
