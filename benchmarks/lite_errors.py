@@ -7,13 +7,16 @@ For every method, the shipped lite model retrained with it (``weights = auto``) 
 through the evaluation pipeline (the one of ``levstereo eval``, SBN 500 000 events) on every GT frame of ``BAG``.
 Errors are over the valid GT pixels; a pixel without a prediction counts as an error (the official protocol).
 The combination takes classical's value where it has one within ``--agree-px`` of lite's, else lite's: an upper
-reference for what a finer refinement of lite could gain, at the cost of running both matchers.
+reference for what a finer refinement of lite could gain, at the cost of running both matchers. The regional share
+is the part of lite's 1–2 px errors that lie where the mean signed error over a ``REGION_PX`` square exceeds
+``REGIONAL_OFFSET_PX``: offsets of whole surfaces rather than pixel noise.
 """
 from __future__ import annotations
 
 import argparse
 
 import numpy as np
+from scipy.ndimage import uniform_filter
 
 from levstereo_core.backbones import make_backbone
 from levstereo_core.evaluation.metrics import valid_gt_mask
@@ -22,11 +25,24 @@ from levstereo_core.evaluation.sources import open_source
 from levstereo_core.pipeline import FusionConfig
 
 BANDS_PX = (1.0, 2.0, 3.0)
+REGION_PX = 15
+REGIONAL_OFFSET_PX = 0.8
 
 
 def absolute_errors(disparity: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """|prediction − GT| over the valid GT pixels, ``inf`` where there is no prediction (0)."""
     return np.where(disparity > 0, np.abs(disparity - gt), np.inf)[valid_gt_mask(gt)]
+
+
+def regional_band_errors(disparity: np.ndarray, gt: np.ndarray) -> tuple[int, int]:
+    """(pixels off by (1, 2] px, those of them where the mean signed error of the valid GT pixels of the
+    ``REGION_PX`` square around them exceeds ``REGIONAL_OFFSET_PX``). Pixels without a prediction are left out."""
+    valid = valid_gt_mask(gt) & (disparity > 0)
+    signed = np.where(valid, disparity - gt, 0.0)
+    band = valid & (np.abs(signed) > 1) & (np.abs(signed) <= 2)
+    weight = uniform_filter(valid.astype(np.float64), REGION_PX, mode="constant")
+    mean = uniform_filter(signed.astype(np.float64), REGION_PX, mode="constant") / np.maximum(weight, 1e-12)
+    return int(band.sum()), int((band & (np.abs(mean) > REGIONAL_OFFSET_PX)).sum())
 
 
 def combine(lite: np.ndarray, classical: np.ndarray, agree_px: float) -> np.ndarray:
@@ -68,6 +84,9 @@ def main() -> None:
         e_lite = np.concatenate([absolute_errors(d, g) for d, g in lite])
         print(f"lite {backbone.weights_path.name} + {method}: {shares(e_lite)}; no prediction "
               f"{100 * np.mean(np.isinf(e_lite)):.2f} %")
+        band, regional = np.sum([regional_band_errors(d, g) for d, g in lite], axis=0)
+        print(f"  of those off by (1, 2] px, {100 * regional / max(band, 1):.1f} % lie where the mean signed error "
+              f"over {REGION_PX} x {REGION_PX} px exceeds {REGIONAL_OFFSET_PX:g} px")
         off = (e_lite > 1) & (e_lite <= 2)
         print(f"  where lite is off by (1, 2] px, classical is within 1 px at "
               f"{100 * np.mean(e_classical[off] <= 1):.1f} % and has no prediction at "

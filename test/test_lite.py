@@ -275,3 +275,16 @@ def test_the_error_analysis_counts_missing_predictions_and_combines_where_the_tw
     classical = np.array([[10.2, 0.0, 5.0, 26.0]], np.float32)
     np.testing.assert_allclose(absolute_errors(classical, gt), [0.2, np.inf, 6.0], rtol=1e-6)
     np.testing.assert_allclose(combine(lite, classical, 2.0), [[10.2, 9.8, 5.0, 20.0]])
+
+
+def test_the_error_analysis_tells_a_surface_offset_from_pixel_noise():
+    from benchmarks.lite_errors import regional_band_errors
+
+    gt = np.full((40, 60), 30.0, np.float32)
+    offset = gt + 1.5  # a whole surface 1.5 px off
+    assert regional_band_errors(offset, gt) == (40 * 60, 40 * 60)
+    noisy = gt.copy()
+    noisy[::4, ::4] += 1.5  # isolated pixels off by 1.5 px, the rest exact: the local mean stays near 0
+    noisy[::4, 2::4] -= 1.5
+    band, regional = regional_band_errors(noisy, gt)
+    assert band == noisy[::4, ::4].size + noisy[::4, 2::4].size and regional == 0
