@@ -11,12 +11,13 @@
 #      voxel-grid BTH and VSH models (24 epochs); the mdes VSH and histogram BTH models (16 epochs);
 #   4. once more, into a third OUT: the mdes BTH and VSH models (32 epochs);
 #   5. into a fourth OUT: the mdes BTH and VSH models (12 epochs), shipping their final weights (SHIP=final);
-#   6. into a fifth OUT: the histogram VSH and BTH models (24 epochs), shipping their final weights.
-# Steps 2-4 replace a shipped model only when its validation 1PE is lower (scripts/ship_models.py --merge), steps 5
-# and 6 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
+#   6. into a fifth OUT: the histogram VSH and BTH models (24 epochs), shipping their final weights;
+#   7. into a sixth OUT: the voxel-grid BTH and VSH models (16 epochs), shipping their final weights.
+# Steps 2-4 replace a shipped model only when its validation 1PE is lower (scripts/ship_models.py --merge), steps
+# 5-7 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
 # when rerun. Measured here, step by step (docs/training.md): simulation about 25 min, train_models.sh 26 min, the
-# first four finetune steps 35, 40, 24 and 18 min, the next three 38, 44 and 24 min, then 65, 19 and ROUND5 min of
-# wall time; about TOTAL in all on 2 cores.
+# first four finetune steps 35, 40, 24 and 18 min, the next three 38, 44 and 24 min, then 65, 19, 30 and 25 min of
+# wall time; about 6 h 55 min in all on 2 cores.
 #
 #   bash scripts/remake_models.sh
 set -euo pipefail
@@ -36,3 +37,5 @@ round4=(env OUT=out/finetune_models_round4 DATA=out/finetune_models/data SHIP=fi
 "${round4[@]}" MODELS="mdes_bth mdes_vsh" EPOCHS=12 bash scripts/finetune_models.sh
 round5=(env OUT=out/finetune_models_round5 DATA=out/finetune_models/data SHIP=final)
 "${round5[@]}" MODELS="histogram_vsh histogram_bth" EPOCHS=24 bash scripts/finetune_models.sh
+round6=(env OUT=out/finetune_models_round6 DATA=out/finetune_models/data SHIP=final)
+"${round6[@]}" MODELS="voxelgrid_bth voxelgrid_vsh" EPOCHS=16 bash scripts/finetune_models.sh
