@@ -2,8 +2,8 @@
 
     python scripts/ship_models.py RUNS_DIR levstereo_core/models/lite [--merge] [--final] [--command TEXT]
 
-For every ``RUNS_DIR/<representation>_<variant>/best.pth`` (``--final``: ``final.pth``) it writes ``<representation>_<variant>.pth`` (weights
-only, no optimizer state) and one ``provenance.json``: per model the data (recordings and simulator seeds), the
+For every ``RUNS_DIR/<representation>_<variant>/best.pth`` (``--final``: ``final.pth``) it writes
+``<representation>_<variant>.pth`` (weights only, no optimizer state) and one ``provenance.json``: per model the data (recordings and simulator seeds), the
 training settings, the commit the code was at, the validation metrics of every epoch and of the shipped epoch.
 
 ``--merge`` keeps the existing ``provenance.json`` and replaces a model only when its run's best validation 1PE is
@@ -12,8 +12,8 @@ lower than the shipped one's (on the same validation recordings); each replaced 
 
 ``--final`` ships each run's final weights, the end of its learning-rate schedule, instead of the epoch with the
 lowest validation 1PE, and with ``--merge`` replaces the shipped model whatever its validation 1PE. On the 38
-validation frames of the shipped models the 1PE moves by up to 2 points between the last epochs, where the
-learning rate is near zero, so picking the lowest one mostly picks noise (docs/training.md).
+validation frames of the shipped models the 1PE moved by up to 2.3 points from one of the last epochs to the next,
+where the learning rate is near zero, so picking the lowest one mostly picks noise (docs/training.md).
 """
 from __future__ import annotations
 
@@ -62,17 +62,17 @@ def main() -> int:
         epochs = summary.get("epochs", [])
         validated = [e for e in epochs if e.get("validation") and e["epoch"] > 0]
         if args.final:
-            best = max(validated, key=lambda e: e["epoch"], default=None)
-            if best is not None and best["epoch"] != max(e["epoch"] for e in epochs):
+            chosen = max(validated, key=lambda e: e["epoch"], default=None)
+            if chosen is not None and chosen["epoch"] != max(e["epoch"] for e in epochs):
                 raise SystemExit(f"{run.name}: the final epoch was not validated; ship it with its validation")
         else:
-            best = min(validated, key=lambda e: e["validation"]["1PE"], default=None)
+            chosen = min(validated, key=lambda e: e["validation"]["1PE"], default=None)
         old = provenance["models"].get(run.name) if args.merge else None
-        if old is not None and not args.final and (best is None or (old.get("validation") and
-                                                                    old["validation"]["1PE"] <=
-                                                                    best["validation"]["1PE"])):
+        old_is_better = chosen is None or bool(old and old.get("validation")
+                                               and old["validation"]["1PE"] <= chosen["validation"]["1PE"])
+        if old is not None and not args.final and old_is_better:
             print(f"{run.name}: kept the shipped model (validation 1PE {old['validation']['1PE']:.2f}; this run: "
-                  f"{best['validation']['1PE'] if best else 'none':.5})")
+                  f"{chosen['validation']['1PE'] if chosen else 'none':.5})")
             continue
         shutil.copyfile(run / weights, target / f"{run.name}.pth")
         settings = config["config"]
@@ -87,9 +87,9 @@ def main() -> int:
             "val_frames": config["val_frames"],
             "settings": settings,
             "torch": config.get("torch"),
-            "shipped_epoch": best["epoch"] if best else None,
+            "shipped_epoch": chosen["epoch"] if chosen else None,
             "selection": "final epoch" if args.final else "lowest validation 1PE",
-            "validation": best["validation"] if best else None,
+            "validation": chosen["validation"] if chosen else None,
             "validation_per_epoch": {e["epoch"]: e["validation"] for e in epochs if e.get("validation")},
             "train_seconds": sum(e.get("seconds", 0.0) for e in epochs),
             **({"commit": _commit(), "command": args.command, "replaced": old} if args.merge else {}),
