@@ -3,8 +3,9 @@
     python scripts/ship_models.py RUNS_DIR levstereo_core/models/lite [--merge] [--final] [--command TEXT]
 
 For every ``RUNS_DIR/<representation>_<variant>/best.pth`` (``--final``: ``final.pth``) it writes
-``<representation>_<variant>.pth`` (weights only, no optimizer state) and one ``provenance.json``: per model the data (recordings and simulator seeds), the
-training settings, the commit the code was at, the validation metrics of every epoch and of the shipped epoch.
+``<representation>_<variant>.pth`` (weights only, no optimizer state) and one ``provenance.json``: per model the
+data (recordings and simulator seeds), the training settings, the commit the code was at, the validation metrics
+of every epoch and of the shipped epoch.
 
 ``--merge`` keeps the existing ``provenance.json`` and replaces a model only when its run's best validation 1PE is
 lower than the shipped one's (on the same validation recordings); each replaced entry records its own commit and
@@ -68,9 +69,9 @@ def main() -> int:
         else:
             chosen = min(validated, key=lambda e: e["validation"]["1PE"], default=None)
         old = provenance["models"].get(run.name) if args.merge else None
-        old_is_better = chosen is None or bool(old and old.get("validation")
-                                               and old["validation"]["1PE"] <= chosen["validation"]["1PE"])
-        if old is not None and not args.final and old_is_better:
+        keep_shipped = old is not None and not args.final and (
+            chosen is None or bool(old.get("validation") and old["validation"]["1PE"] <= chosen["validation"]["1PE"]))
+        if keep_shipped:
             print(f"{run.name}: kept the shipped model (validation 1PE {old['validation']['1PE']:.2f}; this run: "
                   f"{chosen['validation']['1PE'] if chosen else 'none':.5})")
             continue

@@ -2,7 +2,9 @@
 ship_models.py picks the weights it is asked for."""
 from __future__ import annotations
 
+import json
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -22,8 +24,6 @@ def test_script_parses(script):
 
 def _fake_run(runs: Path, name: str, validation_1pe: dict[int, float]) -> None:
     """A finished training run as ship_models.py reads it: settings, per-epoch validation and two weights files."""
-    import json
-
     run = runs / name
     run.mkdir(parents=True)
     settings = {"representation": name.split("_")[0], "fusion": name.split("_")[1], "init_checkpoint": ""}
@@ -37,9 +37,6 @@ def _fake_run(runs: Path, name: str, validation_1pe: dict[int, float]) -> None:
 
 
 def test_ship_models_ships_the_best_validation_epoch_or_with_final_the_last(tmp_path):
-    import json
-    import sys
-
     script = Path(__file__).resolve().parent.parent / "scripts" / "ship_models.py"
     runs, target = tmp_path / "runs", tmp_path / "models"
     _fake_run(runs, "mdes_bth", {0: 40.0, 1: 30.0, 2: 33.0})
