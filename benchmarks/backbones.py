@@ -333,14 +333,14 @@ def _stacks(frame: SimulatedFrame, representation: str, height: int, width: int)
             representations.build(representation, frame.right, height, width))
 
 
-def _lite_backbone(representation: str, max_disparity: int, compile: bool = False):
-    """lite with its shipped baseline weights for ``representation``, untrained where none are shipped (the
-    timing does not depend on the weights); ``compile``: through torch.compile."""
+def _lite_backbone(representation: str, max_disparity: int, compile: bool = False, width: str = "full"):
+    """lite with its shipped baseline weights for ``representation`` at ``width``, untrained where none are shipped
+    (the timing does not depend on the weights); ``compile``: through torch.compile."""
     from levstereo_core.backbones import make_backbone
     from levstereo_core.backbones.lite import shipped_path
 
-    shipped = shipped_path(representation, "baseline").is_file()
-    return make_backbone("lite", representation=representation, max_disparity=max_disparity,
+    shipped = shipped_path(representation, "baseline", width).is_file()
+    return make_backbone("lite", representation=representation, max_disparity=max_disparity, width=width,
                          weights="baseline" if shipped else "none", device="cpu", compile=compile)
 
 
@@ -370,6 +370,7 @@ def run(quick: bool = False) -> list[BenchResult]:
     # the benchmark's concentration stacks are already reduced to one channel; lite takes the 12-channel MDES input
     lite = {rep: _lite_backbone(rep, D) for rep in reps if rep != "concentration"}
     compiled, compile_s = {}, {}
+    half = {rep: _lite_backbone(rep, D, width="half") for rep in ("mdes", "histogram")}
     for rep in ("mdes", "histogram"):
         compiled[rep] = _lite_backbone(rep, D, compile=True)
         t0 = time.perf_counter()
@@ -399,6 +400,7 @@ def run(quick: bool = False) -> list[BenchResult]:
                     "sgbm": lambda: sgbm_predict(sgbm, gray_l, gray_r),
                     "lite": lambda: lite[rep].predict(left, right),
                     "lite_compiled": lambda: compiled[rep].predict(left, right),
+                    "lite_half": lambda: half[rep].predict(left, right),
                 }, repeat)
                 for k, v in measured.items():
                     timings[(rep, k)] = v
@@ -432,6 +434,10 @@ def run(quick: bool = False) -> list[BenchResult]:
         out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.compile (torch.compile)", t[0], "ms",
                                target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; {state}; compiling took "
                                f"{compile_s[rep]:.1f} s before the timing"))
+        t = timings[(rep, "lite_half")]
+        out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.width half", t[0], "ms",
+                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; weights "
+                               f"{half[rep].weights_path.name if half[rep].weights_path else 'untrained'}"))
     for key, unit in (("1PE", "%"), ("2PE", "%"), ("MAE", "px")):
         out.append(BenchResult(f"classical {key} (official: invalid counts)", m["classical"][key], unit, note=where))
         out.append(BenchResult(f"SGBM {key} (official: invalid counts)", m["sgbm"][key], unit, note=where))

@@ -15,9 +15,10 @@ from levstereo_core.backbones.checkpoint import CheckpointError
 from levstereo_core.backbones.secff import REPRESENTATION_CHANNELS
 from levstereo_core.config import ConfigError
 from levstereo_core.fusion.inputs import warp_hints_to_right
-from levstereo_core.backbones.nn.lite_net import LiteStereoNet, channel_scales, convex_upsample, warp_hints_to_right_torch
+from levstereo_core.backbones.nn.lite_net import (_CHANNEL_PLAN, LiteStereoNet, channel_scales, convex_upsample,
+                                                  narrowed_state_dict, warp_hints_to_right_torch)
 from levstereo_core.training.config import TrainConfig
-from levstereo_core.training.loop import Trainer
+from levstereo_core.training.loop import Trainer, TrainingError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,6 +153,50 @@ def test_reference_convex_upsampling():
     torch.testing.assert_close(got[0], expected)
 
 
+# --------------------------------------------------------------------------------------------- width
+@pytest.mark.parametrize("fusion,concentration", [("none", False), ("concat", False), ("none", True)])
+def test_narrowing_covers_every_convolution_and_keeps_the_strongest_channels(fusion, concentration):
+    torch.manual_seed(0)
+    full = LiteStereoNet(12, max_disparity=48, fusion=fusion, concentration=concentration)
+    half = LiteStereoNet(12, max_disparity=48, fusion=fusion, concentration=concentration, width="half")
+    convolutions = {name[:-len(".weight")] for name, value in full.state_dict().items()
+                    if value.dim() == 4 and not name.startswith("concentration_net")}
+    assert convolutions == {name for name, *_ in _CHANNEL_PLAN}
+    count = lambda net: sum(p.numel() for n, p in net.named_parameters() if not n.startswith("concentration_net"))  # noqa: E731
+    assert count(half) < 0.35 * count(full)
+    state = full.state_dict()
+    narrowed = narrowed_state_dict(state, half)
+    half.load_state_dict(narrowed)  # every shape fits
+    # the stem keeps the 8 of its 16 filters of largest norm, with all input channels
+    norms = state["tower.down2.0.weight"].flatten(1).norm(dim=1)
+    kept = torch.sort(torch.topk(norms, 8).indices).values
+    torch.testing.assert_close(narrowed["tower.down2.0.weight"], state["tower.down2.0.weight"][kept])
+    # the next convolution reads exactly those channels
+    torch.testing.assert_close(narrowed["tower.down4.0.weight"].shape[1], 8)
+    x = torch.rand(1, 12, 48, 64)
+    assert [tuple(d.shape) for d in half(x, x)] == [(1, 6, 8), (1, 12, 16), (1, 48, 64)]
+
+
+def test_a_half_width_checkpoint_is_refused_by_a_full_width_backbone_and_picked_by_name(monkeypatch, tmp_path):
+    half = make_backbone("lite", representation="mdes", weights="none", width="half", device="cpu")
+    path = half.save(tmp_path / "half.pth")
+    loaded = make_backbone("lite", representation="mdes", checkpoint=str(path), width="half", device="cpu")
+    left, right = _stacks(12, 24, 40)
+    np.testing.assert_array_equal(loaded.predict(left, right), half.predict(left, right))
+    with pytest.raises(CheckpointError, match="network width 'half'.*'full'"):
+        make_backbone("lite", representation="mdes", checkpoint=str(path))
+    with pytest.raises(ConfigError, match="width"):
+        make_backbone("lite", representation="mdes", weights="none", width="quarter")
+    monkeypatch.setattr(lite_module, "MODELS_DIR", tmp_path)
+    half.save(tmp_path / "mdes_bth_half.pth")
+    make_backbone("lite", representation="mdes", weights="none", device="cpu").save(tmp_path / "mdes_baseline.pth")
+    pick = lambda **kw: lite_module.select_weights(lite_module.LiteConfig(representation="mdes", **kw)).name  # noqa: E731
+    assert pick(weights="auto", fusion_method="bth", width="half") == "mdes_bth_half.pth"
+    assert pick(weights="auto", fusion_method="bth") == "mdes_baseline.pth"  # no full-width bth model here
+    with pytest.raises(CheckpointError, match="mdes_vsh_half.pth .*at width 'half'.*mdes: bth"):
+        pick(weights="vsh", width="half")
+
+
 # --------------------------------------------------------------------------------------------- checkpoints
 def test_checkpoints_for_another_network_representation_or_fusion_are_refused(tmp_path):
     backbone = make_backbone("lite", representation="mdes", weights="none", device="cpu")
@@ -226,6 +271,22 @@ def test_training_lite_learns(tmp_path):
     moved_state = moved.backbone.network.state_dict()
     for name, value in trainer.backbone.network.state_dict().items():
         torch.testing.assert_close(moved_state[name], value, rtol=0, atol=0)
+    # a half-width run starts from the full-width weights narrowed; it cannot resume a full-width run
+    narrow = dict(backbone="lite", batch_size=2, crop_height=32, crop_width=64, num_events=4000, num_workers=0,
+                  max_disparity=48, lite_width="half")
+    narrowed = Trainer(TrainConfig(**narrow, init_checkpoint=str(tmp_path / "run" / "final.pth")), [source],
+                       tmp_path / "half", frame_range=(0, 12), log=None)
+    expected = narrowed_state_dict(trainer.backbone.network.state_dict(), narrowed.network)
+    for name, value in narrowed.network.state_dict().items():
+        torch.testing.assert_close(value, expected[name], rtol=0, atol=0)
+    with pytest.raises(TrainingError, match="lite width 'full', this run uses 'half'"):
+        Trainer(TrainConfig(**narrow), [source], tmp_path / "half2", frame_range=(0, 12),
+                log=None).resume(tmp_path / "run" / "last.pth")
+    with pytest.raises(CheckpointError, match="narrower than this run's 'full'"):
+        Trainer(TrainConfig(**{**narrow, "lite_width": "full"}, init_checkpoint=str(narrowed.backbone.save(
+            tmp_path / "half.pth"))), [source], tmp_path / "wide", frame_range=(0, 12), log=None)
+    with pytest.raises(ConfigError, match="lite_width 'half' applies to the lite backbone only"):
+        TrainConfig(lite_width="half")
 
 
 # --------------------------------------------------------------------------------------------- evaluation

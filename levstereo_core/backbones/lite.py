@@ -32,7 +32,7 @@ from levstereo_core.backbones.pair_inputs import hint_tensor as hints_to_tensor
 from levstereo_core.backbones.pair_inputs import pair_tensors, valid_disparity
 from levstereo_core.backbones.secff import REPRESENTATION_CHANNELS, REPRESENTATIONS, pad_top_right, padding_for, resolve_device
 from levstereo_core.config import ConfigError, from_mapping, param
-from levstereo_core.backbones.nn.lite_net import LITE_FUSIONS, PYRAMID_WEIGHTS, SIZE_MULTIPLE, LiteStereoNet
+from levstereo_core.backbones.nn.lite_net import LITE_FUSIONS, LITE_WIDTHS, PYRAMID_WEIGHTS, SIZE_MULTIPLE, LiteStereoNet
 
 NETWORK_NAME = "lite"
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models" / "lite"
@@ -57,6 +57,8 @@ class LiteConfig:
     fusion_method: str = param("none", "fusion method of the requests, used only by weights = auto to pick the "
                                "retrained model")
     fusion: str = param("none", "LiDAR fusion inside the network", choices=LITE_FUSIONS)
+    width: str = param("full", "network width: full, or half (half the channels: about twice as fast, less "
+                       "accurate; docs/lite.md)", choices=tuple(LITE_WIDTHS))
     device: str = param("auto", "torch device: auto (CUDA when available), cpu, cuda or cuda:N")
     num_threads: int = param(0, "torch CPU threads (torch.set_num_threads, process-wide); 0 = leave as is")
     compile: bool = param(False, "run predict through torch.compile (inductor: needs a C++ compiler on CPU, triton "
@@ -67,16 +69,21 @@ class LiteConfig:
     seed: int = param(0, "seed of the initial weights when weights = none")
 
 
-def shipped_path(representation: str, variant: str) -> Path:
-    """Where the shipped model ``variant`` of ``representation`` lives (it may not exist)."""
-    return MODELS_DIR / f"{representation}_{variant}.pth"
+def shipped_name(representation: str, variant: str, width: str = "full") -> str:
+    """The name of a shipped model (its file name without ``.pth`` and its key in ``provenance.json``)."""
+    return f"{representation}_{variant}" + ("" if width == "full" else f"_{width}")
 
 
-def shipped_models() -> dict[str, list[str]]:
-    """Representation → the shipped variants present on disk."""
+def shipped_path(representation: str, variant: str, width: str = "full") -> Path:
+    """Where the shipped model ``variant`` of ``representation`` at ``width`` lives (it may not exist)."""
+    return MODELS_DIR / f"{shipped_name(representation, variant, width)}.pth"
+
+
+def shipped_models(width: str = "full") -> dict[str, list[str]]:
+    """Representation → the shipped variants present on disk at ``width``."""
     found: dict[str, list[str]] = {}
     for rep in REPRESENTATIONS:
-        variants = [v for v in SHIPPED_VARIANTS if shipped_path(rep, v).is_file()]
+        variants = [v for v in SHIPPED_VARIANTS if shipped_path(rep, v, width).is_file()]
         if variants:
             found[rep] = variants
     return found
@@ -97,14 +104,14 @@ def select_weights(config: LiteConfig) -> Path | None:
     variant = config.weights
     if variant == "auto":
         wanted = "bth" if config.fusion_method in ("bth", "bth_single") else config.fusion_method
-        variant = wanted if shipped_path(config.representation, wanted).is_file() else "baseline"
-    path = shipped_path(config.representation, variant)
+        variant = wanted if shipped_path(config.representation, wanted, config.width).is_file() else "baseline"
+    path = shipped_path(config.representation, variant, config.width)
     if not path.is_file():
-        have = shipped_models()
+        have = shipped_models(config.width)
         listing = ", ".join(f"{r}: {'/'.join(v)}" for r, v in have.items()) or "none"
         raise CheckpointError(f"no shipped lite weights {path.name} for representation {config.representation!r} "
-                              f"(shipped: {listing}); train them with scripts/train_models.sh, pass "
-                              "lite.checkpoint, or use the classical backbone")
+                              f"at width {config.width!r} (shipped at that width: {listing}); train them with "
+                              "scripts/train_models.sh, pass lite.checkpoint, or use the classical backbone")
     return path
 
 
@@ -136,7 +143,8 @@ class LiteBackbone:
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the caller's RNG state
             torch.manual_seed(config.seed)
             network = LiteStereoNet(self.in_channels, config.max_disparity, config.fusion, config.guided_k,
-                                    config.guided_c, concentration=config.representation == "concentration")
+                                    config.guided_c, concentration=config.representation == "concentration",
+                                    width=config.width)
         if self.checkpoint is not None:
             load_into(network, self.checkpoint)
         self.network = network.to(self.device).eval()
@@ -160,6 +168,7 @@ class LiteBackbone:
         checks = [("representation", ckpt.representation, self.representation),
                   ("input channels", meta.get("in_channels"), self.in_channels),
                   ("max disparity", meta.get("max_disparity"), self.max_disparity),
+                  ("network width", meta.get("width", "full"), self.config.width),
                   ("in-network fusion", lidar(meta.get("fusion")), lidar(self.config.fusion))]
         for what, have, want in checks:
             if have is not None and have != want:
@@ -190,7 +199,7 @@ class LiteBackbone:
     def save(self, path, **kwargs) -> Path:
         """Write the current weights (``save_checkpoint`` layout, ``levstereo.network = "lite"``)."""
         meta = {"network": NETWORK_NAME, "fusion": self.config.fusion, "in_channels": self.in_channels,
-                "max_disparity": self.max_disparity, "guided_k": self.config.guided_k,
+                "max_disparity": self.max_disparity, "width": self.config.width, "guided_k": self.config.guided_k,
                 "guided_c": self.config.guided_c}
         meta.update(kwargs.pop("levstereo", {}) or {})
         return save_checkpoint(path, self.network, representation=self.representation, levstereo=meta,

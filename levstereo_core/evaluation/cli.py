@@ -25,6 +25,7 @@ from pathlib import Path
 
 from levstereo_core.backbones import BACKBONE_NAMES, make_backbone
 from levstereo_core.backbones.checkpoint import CheckpointError
+from levstereo_core.backbones.nn.lite_net import LITE_WIDTHS
 from levstereo_core.evaluation import offsets as offsets_mod
 from levstereo_core.evaluation.panels import PanelCollector
 from levstereo_core.evaluation.runner import (DEFAULT_METHODS, LEARNED_ONLY_METHODS, evaluate_grid,
@@ -44,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", help="secff / lite: one (baseline) checkpoint for every representation")
     parser.add_argument("--checkpoint-dir", help="secff / lite: a folder with <representation>_<variant>.pth "
                         "(variant: baseline, bth, vsh) or <representation>.pth per representation")
+    parser.add_argument("--lite-width", choices=tuple(LITE_WIDTHS), default="full",
+                        help="lite: network width of the shipped weights (half: <representation>_<variant>_half.pth)")
     parser.add_argument("--protocol", choices=PROTOCOLS, default="both",
                         help="learned backbones: pretrained (baseline weights + test-time fusion), retrained "
                              "(weights trained with each fusion) or both (default)")
@@ -118,7 +121,7 @@ def backbone_factory(args, protocol: str = "pretrained"):
         checkpoint = _checkpoint_for(args, representation, variant)
         key = (representation, fusion, variant, checkpoint)
         if key not in cache:
-            extra = {"weights": variant} if args.backbone == "lite" else {}
+            extra = {"weights": variant, "width": args.lite_width} if args.backbone == "lite" else {}
             cache[key] = make_backbone(args.backbone, representation=representation, fusion=fusion,
                                        checkpoint=checkpoint, max_disparity=args.max_disparity, **extra)
         return cache[key]

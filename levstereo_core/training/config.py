@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from levstereo_core.config import ConfigError, field_specs, param
+from levstereo_core.backbones.nn.lite_net import LITE_WIDTHS
 from levstereo_core.pipeline import REPRESENTATION_NAMES, network_fusion  # noqa: F401 (re-exported)
 
 TRAIN_FUSIONS = ("none", "guided", "concat", "guided_concat", "vsh", "bth", "bth_single")
@@ -76,6 +77,9 @@ class TrainConfig:
     init_checkpoint: str = param("", "start from these weights (e.g. a baseline .pth); empty = seeded init")
     init_other_representation: bool = param(False, "accept initial weights trained on another representation with "
                                             "the same input channel count (transfer, e.g. mdes → voxelgrid)")
+    lite_width: str = param("full", "lite network width (lite only): full, or half (half the channels); a half run "
+                            "may start from full-width weights (--init-checkpoint): they are narrowed to its width",
+                            choices=tuple(LITE_WIDTHS))
 
     def __post_init__(self) -> None:
         for name, _typ, _default, _description, choices in field_specs(TrainConfig):
@@ -103,6 +107,8 @@ class TrainConfig:
             )
         if not 0 <= self.vertical_flip <= 1:
             raise ConfigError(f"TrainConfig.vertical_flip is a probability, got {self.vertical_flip}")
+        if self.lite_width != "full" and self.backbone != "lite":
+            raise ConfigError(f"TrainConfig.lite_width {self.lite_width!r} applies to the lite backbone only")
         disparity_multiple = 8 if self.backbone == "lite" else 12
         if self.max_disparity <= 0 or self.max_disparity % disparity_multiple:
             raise ConfigError(f"TrainConfig.max_disparity must be a positive multiple of {disparity_multiple} for "

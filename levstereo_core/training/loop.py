@@ -35,6 +35,7 @@ from levstereo_core.backbones import make_backbone
 from levstereo_core.backbones.checkpoint import LIDAR_PREFIX, CheckpointError, load_checkpoint, load_into
 from levstereo_core.config import to_mapping
 from levstereo_core.evaluation.metrics import MetricsAccumulator
+from levstereo_core.backbones.nn.lite_net import LITE_WIDTHS, narrowed_state_dict
 from levstereo_core.backbones.nn.loss import DEFAULT_PYRAMID_WEIGHTS, multiscale_disparity_loss
 from levstereo_core.pipeline import FusionConfig, RequestRejected
 from levstereo_core.training.config import TrainConfig
@@ -110,7 +111,7 @@ class Trainer:
                                     f"{config.batch_size} (lower --batch-size or add data)")
         self.val_dataset = (TrainingFrames(val_sources, config, augment=False, frame_range=val_frame_range,
                                            fusion_config=fusion_config) if val_sources else None)
-        extra = {"weights": "none"} if config.backbone == "lite" else {}
+        extra = {"weights": "none", "width": config.lite_width} if config.backbone == "lite" else {}
         self.backbone = make_backbone(config.backbone, representation=config.representation,
                                       fusion=config.network_fusion, max_disparity=config.max_disparity,
                                       device=self.dist.device(config.device), seed=config.seed, **extra)
@@ -155,9 +156,25 @@ class Trainer:
         # A Concat run may start from a plain (baseline) checkpoint: its LiDAR branch then starts from the seeded init.
         ignore = (LIDAR_PREFIX,) if self.config.network_fusion in ("concat", "guided_concat") and not ckpt.lidar_input \
             else ()
-        load_into(self.network, ckpt, ignore_missing_prefixes=ignore)
+        narrowed = self._fit_width(ckpt)
+        load_into(self.network, narrowed if narrowed is not None else ckpt, ignore_missing_prefixes=ignore)
         self.log(f"initial weights from {path}" + (f" (trained on {ckpt.representation})" if other else "")
-                 + (" (LiDAR branch freshly initialised)" if ignore else ""))
+                 + (" (LiDAR branch freshly initialised)" if ignore else "")
+                 + (f" (narrowed to width {self.config.lite_width!r})" if narrowed is not None else ""))
+
+    def _fit_width(self, ckpt) -> dict | None:
+        """lite: the checkpoint's weights narrowed to this run's width when it is wider (None: same width);
+        a narrower checkpoint is refused."""
+        if self.config.backbone != "lite":
+            return None
+        have = (ckpt.levstereo or {}).get("width", "full")
+        want = self.config.lite_width
+        if have == want:
+            return None
+        if LITE_WIDTHS[have].refinement < LITE_WIDTHS[want].refinement:
+            raise CheckpointError(f"{ckpt.path} holds a lite network of width {have!r}, narrower than this run's "
+                                  f"{want!r}: it cannot be widened")
+        return narrowed_state_dict(ckpt.state_dict, self.network)
 
     def _check_network(self, ckpt) -> None:
         network = (ckpt.levstereo or {}).get("network", "secff")
@@ -375,6 +392,8 @@ class Trainer:
                   ("network fusion", (ckpt.levstereo or {}).get("fusion"), cfg.network_fusion),
                   ("fusion strategy", training.get("fusion"), cfg.fusion),
                   ("max disparity", ckpt.max_disparity, cfg.max_disparity)]
+        if cfg.backbone == "lite":
+            checks.append(("lite width", (ckpt.levstereo or {}).get("width", "full"), cfg.lite_width))
         for what, have, want in checks:
             if have is not None and have != want:
                 raise TrainingError(f"{path} was trained with {what} {have!r}, this run uses {want!r} (resume with "

@@ -26,6 +26,7 @@ input resolution, never at full resolution.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -40,6 +41,21 @@ PYRAMID_WEIGHTS = (0.5, 0.7, 1.0)
 SIZE_MULTIPLE = 8
 INITIAL_TEMPERATURE = 10.0  # cosine similarities × 10: a peaked soft-argmax from the first step
 HINT_SCALE = 1.0 / 32.0  # Concat input channel: disparity / 32 px keeps it near the scaled stacks' range
+
+
+class LiteWidths(NamedTuple):
+    """Channel counts of the network: the feature tower at 1/2, 1/4 and 1/8 resolution, the cost aggregation
+    and the 1/4 refinement."""
+
+    half_res: int
+    quarter_res: int
+    eighth_res: int
+    aggregation: int
+    refinement: int
+
+
+# "half" has half the channels everywhere, about a quarter of the arithmetic (docs/lite.md has its speed and accuracy)
+LITE_WIDTHS = {"full": LiteWidths(16, 24, 32, 48, 24), "half": LiteWidths(8, 12, 16, 24, 12)}
 
 
 def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1, relu: bool = True) -> nn.Sequential:
@@ -89,15 +105,15 @@ def channel_scales(x: torch.Tensor) -> torch.Tensor:
 class FeatureTower(nn.Module):
     """Stack → (1/4 features, 1/8 features)."""
 
-    def __init__(self, in_channels: int):
+    def __init__(self, in_channels: int, widths: "LiteWidths"):
         super().__init__()
-        self.down2 = _conv(in_channels, 16, stride=2)
-        self.down4 = _conv(16, 24, stride=2)
-        self.res4 = ResidualBlock(24)
-        self.down8 = _conv(24, 32, stride=2)
-        self.res8a = ResidualBlock(32)
-        self.res8b = ResidualBlock(32)
-        self.match8 = nn.Conv2d(32, 32, 1)
+        self.down2 = _conv(in_channels, widths.half_res, stride=2)
+        self.down4 = _conv(widths.half_res, widths.quarter_res, stride=2)
+        self.res4 = ResidualBlock(widths.quarter_res)
+        self.down8 = _conv(widths.quarter_res, widths.eighth_res, stride=2)
+        self.res8a = ResidualBlock(widths.eighth_res)
+        self.res8b = ResidualBlock(widths.eighth_res)
+        self.match8 = nn.Conv2d(widths.eighth_res, widths.eighth_res, 1)
 
     def stem(self, x: torch.Tensor, last_channel_fixed: bool) -> torch.Tensor:
         """First stride-2 convolution of one view's ``B×C×H×W`` stack, with each image's channels scaled to unit
@@ -125,7 +141,7 @@ class FeatureTower(nn.Module):
 class CostAggregation(nn.Module):
     """``[correlation volume (D), left 1/8 features]`` → ``D`` matching logits."""
 
-    def __init__(self, num_candidates: int, feature_channels: int = 32, channels: int = 48):
+    def __init__(self, num_candidates: int, feature_channels: int, channels: int):
         super().__init__()
         self.inp = _conv(num_candidates + feature_channels, channels)
         self.blocks = nn.Sequential(ResidualBlock(channels, 1), ResidualBlock(channels, 2))
@@ -149,7 +165,7 @@ def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> torch.Te
 class Refinement(nn.Module):
     """1/4 disparity + features → refined 1/4 disparity and the convex ×4 upsampling mask."""
 
-    def __init__(self, feature_channels: int = 24, channels: int = 24):
+    def __init__(self, feature_channels: int, channels: int):
         super().__init__()
         self.inp = _conv(2 * feature_channels + 1, channels)
         self.blocks = nn.Sequential(ResidualBlock(channels, 1), ResidualBlock(channels, 2))
@@ -191,13 +207,16 @@ class LiteStereoNet(nn.Module):
             input channel) or ``guided_concat``.
         guided_k, guided_c: Guided modulation parameters (paper: 10, 0.1).
         concentration: run a ConcentrationNet (12 → 1) first (the ``concentration`` representation).
+        width: a key of :data:`LITE_WIDTHS`.
     """
 
     def __init__(self, in_channels: int, max_disparity: int = 192, fusion: str = "none", guided_k: float = 10.0,
-                 guided_c: float = 0.1, concentration: bool = False):
+                 guided_c: float = 0.1, concentration: bool = False, width: str = "full"):
         super().__init__()
         if fusion not in LITE_FUSIONS:
             raise ValueError(f"fusion must be one of {LITE_FUSIONS}, got {fusion!r}")
+        if width not in LITE_WIDTHS:
+            raise ValueError(f"width must be one of {tuple(LITE_WIDTHS)}, got {width!r}")
         if max_disparity <= 0 or max_disparity % SIZE_MULTIPLE:
             raise ValueError(f"max_disparity must be a positive multiple of {SIZE_MULTIPLE}, got {max_disparity}")
         self.in_channels = int(in_channels)
@@ -205,14 +224,16 @@ class LiteStereoNet(nn.Module):
         self.fusion = fusion
         self.guided_k, self.guided_c = float(guided_k), float(guided_c)
         self.uses_concentration = bool(concentration)
+        self.width = width
         self.lidar_input = fusion in ("concat", "guided_concat")
         if concentration:
             self.concentration_net = ConcentrationNet(in_channels, 32, "soft")
         tower_in = (1 if concentration else in_channels) + int(self.lidar_input)
         self.num_candidates = max_disparity // 8
-        self.tower = FeatureTower(tower_in)
-        self.aggregation = CostAggregation(self.num_candidates)
-        self.refinement = Refinement()
+        widths = LITE_WIDTHS[width]
+        self.tower = FeatureTower(tower_in, widths)
+        self.aggregation = CostAggregation(self.num_candidates, widths.eighth_res, widths.aggregation)
+        self.refinement = Refinement(widths.quarter_res, widths.refinement)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(INITIAL_TEMPERATURE)))
 
     size_multiple = SIZE_MULTIPLE
@@ -271,3 +292,61 @@ def warp_hints_to_right_torch(hints: torch.Tensor) -> torch.Tensor:
     index = torch.where(valid, ys * w + target_x.clamp(min=0), torch.zeros_like(xs))
     out.scatter_reduce_(1, index, torch.where(valid, flat, torch.zeros_like(flat)), reduce="amax")
     return out.view(b, 1, h, w)
+
+
+# The channel space each convolution reads (its input channels, in order) and writes, for narrowing a trained
+# network to a smaller width; None is a segment whose channels do not depend on the width (the input stack, the
+# correlation volume, the disparity, the heads' outputs). A space shared by several convolutions (a residual path)
+# keeps the same channels in all of them.
+_CHANNEL_PLAN = (
+    ("tower.down2.0", (None,), "half"),
+    ("tower.down4.0", ("half",), "quarter"),
+    ("tower.res4.conv1.0", ("quarter",), "quarter.inner"),
+    ("tower.res4.conv2.0", ("quarter.inner",), "quarter"),
+    ("tower.down8.0", ("quarter",), "eighth"),
+    ("tower.res8a.conv1.0", ("eighth",), "eighth.inner.a"),
+    ("tower.res8a.conv2.0", ("eighth.inner.a",), "eighth"),
+    ("tower.res8b.conv1.0", ("eighth",), "eighth.inner.b"),
+    ("tower.res8b.conv2.0", ("eighth.inner.b",), "eighth"),
+    ("tower.match8", ("eighth",), "match"),
+    ("aggregation.inp.0", (None, "eighth"), "aggregation"),
+    ("aggregation.blocks.0.conv1.0", ("aggregation",), "aggregation.inner.0"),
+    ("aggregation.blocks.0.conv2.0", ("aggregation.inner.0",), "aggregation"),
+    ("aggregation.blocks.1.conv1.0", ("aggregation",), "aggregation.inner.1"),
+    ("aggregation.blocks.1.conv2.0", ("aggregation.inner.1",), "aggregation"),
+    ("aggregation.out", ("aggregation",), None),
+    ("refinement.inp.0", ("quarter", "quarter", None), "refinement"),
+    ("refinement.blocks.0.conv1.0", ("refinement",), "refinement.inner.0"),
+    ("refinement.blocks.0.conv2.0", ("refinement.inner.0",), "refinement"),
+    ("refinement.blocks.1.conv1.0", ("refinement",), "refinement.inner.1"),
+    ("refinement.blocks.1.conv2.0", ("refinement.inner.1",), "refinement"),
+    ("refinement.residual", ("refinement",), None),
+    ("refinement.mask", ("refinement",), None),
+)
+
+
+def narrowed_state_dict(state: dict[str, torch.Tensor], target: LiteStereoNet) -> dict[str, torch.Tensor]:
+    """The weights of a trained lite network (``state``) narrowed to ``target``'s width, as a start for training
+    it: every channel space keeps its channels of largest filter norm (summed over the convolutions that write
+    it), and each convolution keeps the rows and columns of the kept channels. Other tensors are copied."""
+    wanted = target.state_dict()
+    sizes = {out: wanted[f"{name}.weight"].shape[0] for name, _, out in _CHANNEL_PLAN if out is not None}
+    scores: dict[str, torch.Tensor] = {}
+    for name, _, out in _CHANNEL_PLAN:
+        if out is not None:
+            norms = state[f"{name}.weight"].flatten(1).norm(dim=1)
+            scores[out] = scores.get(out, 0) + norms
+    kept = {space: torch.sort(torch.topk(score, sizes[space]).indices).values for space, score in scores.items()}
+    narrowed = dict(state)
+    for name, inputs, out in _CHANNEL_PLAN:
+        weight, bias = state[f"{name}.weight"], state[f"{name}.bias"]
+        rows = kept[out] if out is not None else torch.arange(weight.shape[0])
+        fixed = weight.shape[1] - sum(scores[space].shape[0] for space in inputs if space is not None)
+        columns, start = [], 0
+        for space in inputs:
+            width = fixed if space is None else scores[space].shape[0]
+            columns.append(start + (torch.arange(width) if space is None else kept[space]))
+            start += width
+        narrowed[f"{name}.weight"] = weight[rows][:, torch.cat(columns)].clone()
+        narrowed[f"{name}.bias"] = bias[rows].clone()
+    return narrowed
