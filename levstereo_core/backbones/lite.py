@@ -7,10 +7,11 @@
   ``weights`` picks the model — ``baseline`` (trained without fusion), ``bth`` / ``vsh`` (retrained with that
   fusion, the paper's retrained protocol), ``auto`` (the model retrained with ``fusion_method`` when one is
   shipped, else the baseline), ``none`` (seeded untrained weights, for tests and training from scratch).
+  ``width = half`` selects the half-width network and its weights (``<representation>_<variant>_half.pth``).
 
 A checkpoint is refused with :class:`~levstereo_core.backbones.checkpoint.CheckpointError` when it was written
-for another network, representation, input channels, disparity range or in-network fusion. The shipped weights
-are simulator-trained (docs/training.md says how they were made and how to train on DSEC / M3ED).
+for another network, representation, input channels, disparity range, network width or in-network fusion. The
+shipped weights are simulator-trained (docs/training.md says how they were made and how to train on DSEC / M3ED).
 
 Inference (:meth:`LiteBackbone.predict`): ``(C, H, W)`` float32 stacks are zero-padded on the top and right to
 multiples of 8, run under ``torch.inference_mode()`` and cropped back to ``(H, W)`` float32 (0 = invalid).

@@ -171,6 +171,8 @@ class Trainer:
         want = self.config.lite_width
         if have == want:
             return None
+        if have not in LITE_WIDTHS:
+            raise CheckpointError(f"{ckpt.path} holds a lite network of unknown width {have!r}")
         if LITE_WIDTHS[have].refinement < LITE_WIDTHS[want].refinement:
             raise CheckpointError(f"{ckpt.path} holds a lite network of width {have!r}, narrower than this run's "
                                   f"{want!r}: it cannot be widened")
