@@ -372,10 +372,11 @@ def run(quick: bool = False) -> list[BenchResult]:
     compiled, compile_s = {}, {}
     half = {rep: _lite_backbone(rep, D, width="half") for rep in ("mdes", "histogram")}
     for rep in ("mdes", "histogram"):
-        compiled[rep] = _lite_backbone(rep, D, compile=True)
-        t0 = time.perf_counter()
-        compiled[rep].prepare(H, W)
-        compile_s[rep] = time.perf_counter() - t0
+        for key, width in ((rep, "full"), ((rep, "half"), "half")):
+            compiled[key] = _lite_backbone(rep, D, compile=True, width=width)
+            t0 = time.perf_counter()
+            compiled[key].prepare(H, W)
+            compile_s[key] = time.perf_counter() - t0
     acc = {k: MetricsAccumulator() for k in ("classical", "sgbm", "lite")}
     acc_valid = {k: MetricsAccumulator(only_predicted=True) for k in ("classical", "sgbm", "lite")}
     density = {k: [] for k in ("classical", "sgbm", "lite")}
@@ -401,6 +402,7 @@ def run(quick: bool = False) -> list[BenchResult]:
                     "lite": lambda: lite[rep].predict(left, right),
                     "lite_compiled": lambda: compiled[rep].predict(left, right),
                     "lite_half": lambda: half[rep].predict(left, right),
+                    "lite_half_compiled": lambda: compiled[(rep, "half")].predict(left, right),
                 }, repeat)
                 for k, v in measured.items():
                     timings[(rep, k)] = v
@@ -434,10 +436,15 @@ def run(quick: bool = False) -> list[BenchResult]:
         out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.compile (torch.compile)", t[0], "ms",
                                target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; {state}; compiling took "
                                f"{compile_s[rep]:.1f} s before the timing"))
+        weights = half[rep].weights_path.name if half[rep].weights_path else "untrained"
         t = timings[(rep, "lite_half")]
         out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.width half", t[0], "ms",
-                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; weights "
-                               f"{half[rep].weights_path.name if half[rep].weights_path else 'untrained'}"))
+                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; weights {weights}"))
+        t = timings[(rep, "lite_half_compiled")]
+        state = "compiled" if compiled[(rep, "half")].compiled else "compile FAILED, uncompiled"
+        out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.width half + lite.compile", t[0], "ms",
+                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; {state}; compiling took "
+                               f"{compile_s[(rep, 'half')]:.1f} s before the timing; weights {weights}"))
     for key, unit in (("1PE", "%"), ("2PE", "%"), ("MAE", "px")):
         out.append(BenchResult(f"classical {key} (official: invalid counts)", m["classical"][key], unit, note=where))
         out.append(BenchResult(f"SGBM {key} (official: invalid counts)", m["sgbm"][key], unit, note=where))

@@ -15,7 +15,8 @@
 # replacing the shipped model. WIDTH=half trains the half-width network (--lite-width half): each run is named
 # NAME_half, starts from NAME_half if shipped, else from the full-width INIT narrowed to half width, and ships as
 # NAME_half.pth.
-# Seeded like train_models.sh. Measured times are in docs/training.md.
+# Seeded like train_models.sh. Measured times are in docs/training.md. Each run holds about 7 GB of memory: on a
+# 24 GiB machine, give MODELS at most two at a time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/env.sh

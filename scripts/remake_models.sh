@@ -13,11 +13,16 @@
 #   5. into a fourth OUT: the mdes BTH and VSH models (12 epochs), shipping their final weights (SHIP=final);
 #   6. into a fifth OUT: the histogram VSH and BTH models (24 epochs), shipping their final weights;
 #   7. into a sixth OUT: the voxel-grid BTH and VSH models (16 epochs), shipping their final weights.
+#   8. the half-width mdes models (WIDTH=half, docs/lite.md): into a seventh OUT the BTH and VSH models, each from
+#      the full-width model narrowed (16 epochs), then the baseline likewise (16 epochs; three training processes
+#      at once need more than this machine's 24 GiB); then into an eighth OUT the BTH and VSH models again, each
+#      from its own half-width weights (16 epochs), shipping final weights.
 # Steps 2-4 replace a shipped model only when its validation 1PE is lower (scripts/ship_models.py --merge), steps
-# 5-7 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
+# 5-8 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
 # when rerun. Measured here, step by step (docs/training.md): simulation about 25 min, train_models.sh 26 min, the
 # first four finetune steps 35, 40, 24 and 18 min, the next three 38, 44 and 24 min, then 65, 19, 30 and 25 min of
-# wall time; about 6 h 55 min in all on 2 cores.
+# wall time, and step 8 85 min (two of its epochs slowed by swapping; without, about 50 min); about 8 h in all on 2
+# cores.
 #
 #   bash scripts/remake_models.sh
 set -euo pipefail
@@ -39,3 +44,9 @@ round5=(env OUT=out/finetune_models_round5 DATA=out/finetune_models/data SHIP=fi
 "${round5[@]}" MODELS="histogram_vsh histogram_bth" EPOCHS=24 bash scripts/finetune_models.sh
 round6=(env OUT=out/finetune_models_round6 DATA=out/finetune_models/data SHIP=final)
 "${round6[@]}" MODELS="voxelgrid_bth voxelgrid_vsh" EPOCHS=16 bash scripts/finetune_models.sh
+half=(env OUT=out/finetune_half DATA=out/finetune_models/data SHIP=final WIDTH=half EPOCHS=16)
+"${half[@]}" MODELS="mdes_bth mdes_vsh" bash scripts/finetune_models.sh
+"${half[@]}" MODELS="mdes_baseline" bash scripts/finetune_models.sh
+half2=(env OUT=out/finetune_half_round2 DATA=out/finetune_models/data SHIP=final WIDTH=half EPOCHS=16)
+"${half2[@]}" MODELS="mdes_bth" bash scripts/finetune_models.sh
+"${half2[@]}" MODELS="mdes_vsh" bash scripts/finetune_models.sh
