@@ -333,6 +333,18 @@ def _stacks(frame: SimulatedFrame, representation: str, height: int, width: int)
             representations.build(representation, frame.right, height, width))
 
 
+TIMED_REPRESENTATIONS = ("mdes", "histogram")
+"""The representations whose backbones are timed (on the first frame, every timed row interleaved in one loop)."""
+
+LITE_VARIANTS: dict[str, tuple[str, bool, str]] = {
+    "lite": ("full", False, ""),
+    "lite_compiled": ("full", True, "lite.compile (torch.compile)"),
+    "lite_half": ("half", False, "lite.width half"),
+    "lite_half_compiled": ("half", True, "lite.width half + lite.compile"),
+}
+"""The timed lite rows: variant → (``lite.width``, ``lite.compile``, the options as the row names them)."""
+
+
 def _lite_backbone(representation: str, max_disparity: int, compile: bool = False, width: str = "full"):
     """lite with its shipped baseline weights for ``representation`` at ``width``, untrained where none are shipped
     (the timing does not depend on the weights); ``compile``: through torch.compile."""
@@ -369,14 +381,14 @@ def run(quick: bool = False) -> list[BenchResult]:
     sgbm = make_sgbm(D)
     # the benchmark's concentration stacks are already reduced to one channel; lite takes the 12-channel MDES input
     lite = {rep: _lite_backbone(rep, D) for rep in reps if rep != "concentration"}
-    compiled, compile_s = {}, {}
-    half = {rep: _lite_backbone(rep, D, width="half") for rep in ("mdes", "histogram")}
-    for rep in ("mdes", "histogram"):
-        for key, width in ((rep, "full"), ((rep, "half"), "half")):
-            compiled[key] = _lite_backbone(rep, D, compile=True, width=width)
-            t0 = time.perf_counter()
-            compiled[key].prepare(H, W)
-            compile_s[key] = time.perf_counter() - t0
+    timed_lite, compile_s = {}, {}  # (variant, representation) → backbone timed on the first frame
+    for rep in TIMED_REPRESENTATIONS:
+        for variant, (width, compile, _) in LITE_VARIANTS.items():
+            timed_lite[(variant, rep)] = backbone = _lite_backbone(rep, D, compile=compile, width=width)
+            if compile:
+                t0 = time.perf_counter()
+                backbone.prepare(H, W)
+                compile_s[(variant, rep)] = time.perf_counter() - t0
     acc = {k: MetricsAccumulator() for k in ("classical", "sgbm", "lite")}
     acc_valid = {k: MetricsAccumulator(only_predicted=True) for k in ("classical", "sgbm", "lite")}
     density = {k: [] for k in ("classical", "sgbm", "lite")}
@@ -394,15 +406,13 @@ def run(quick: bool = False) -> list[BenchResult]:
                 acc[k].add(pred, frame.disparity)
                 acc_valid[k].add(pred, frame.disparity)
                 density[k].append(prediction_density(pred, frame.disparity))
-            if i == 0 and rep in ("mdes", "histogram"):
+            if i == 0 and rep in TIMED_REPRESENTATIONS:
                 measured = _interleaved_ms({
                     "classical": lambda: classical.predict(left, right),
                     "full": lambda: full_range.predict(left, right),
                     "sgbm": lambda: sgbm_predict(sgbm, gray_l, gray_r),
-                    "lite": lambda: lite[rep].predict(left, right),
-                    "lite_compiled": lambda: compiled[rep].predict(left, right),
-                    "lite_half": lambda: half[rep].predict(left, right),
-                    "lite_half_compiled": lambda: compiled[(rep, "half")].predict(left, right),
+                    **{variant: (lambda b=timed_lite[(variant, rep)]: b.predict(left, right))
+                       for variant in LITE_VARIANTS},
                 }, repeat)
                 for k, v in measured.items():
                     timings[(rep, k)] = v
@@ -413,7 +423,7 @@ def run(quick: bool = False) -> list[BenchResult]:
     n = acc["classical"].count
     where = f"{n} simulator frame×representation pairs, seeds {sorted({f.seed for f in frames})}"
     out = []
-    for rep in ("mdes", "histogram"):
+    for rep in TIMED_REPRESENTATIONS:
         c = timings[(rep, "classical")]
         f = timings[(rep, "full")]
         g = timings[(rep, "sgbm")]
@@ -426,25 +436,18 @@ def run(quick: bool = False) -> list[BenchResult]:
                                note=f"process CPU {f[1]:.0f} ms"))
         out.append(BenchResult(f"OpenCV StereoSGBM 480x640 D=192, {rep} as 8-bit", g[0], "ms",
                                note=f"process CPU {g[1]:.0f} ms"))
-        t = timings[(rep, "lite")]
-        out.append(BenchResult(f"lite predict 480x640 D=192, {rep} (torch {torch.get_num_threads()} threads)", t[0],
-                               "ms", target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; target: <= 40 ms and "
-                               f"faster than classical ({c[0]:.1f} ms in this run); weights "
-                               f"{lite[rep].weights_path.name if lite[rep].weights_path else 'untrained'}"))
-        t = timings[(rep, "lite_compiled")]
-        state = "compiled" if compiled[rep].compiled else "compile FAILED, uncompiled"
-        out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.compile (torch.compile)", t[0], "ms",
-                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; {state}; compiling took "
-                               f"{compile_s[rep]:.1f} s before the timing"))
-        weights = half[rep].weights_path.name if half[rep].weights_path else "untrained"
-        t = timings[(rep, "lite_half")]
-        out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.width half", t[0], "ms",
-                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; weights {weights}"))
-        t = timings[(rep, "lite_half_compiled")]
-        state = "compiled" if compiled[(rep, "half")].compiled else "compile FAILED, uncompiled"
-        out.append(BenchResult(f"lite predict 480x640 D=192, {rep}, lite.width half + lite.compile", t[0], "ms",
-                               target=min(40.0, c[0]), note=f"process CPU {t[1]:.0f} ms; {state}; compiling took "
-                               f"{compile_s[(rep, 'half')]:.1f} s before the timing; weights {weights}"))
+        for variant, (_, compile, options) in LITE_VARIANTS.items():
+            backbone, t = timed_lite[(variant, rep)], timings[(rep, variant)]
+            notes = [f"process CPU {t[1]:.0f} ms"]
+            if compile:
+                notes += ["compiled" if backbone.compiled else "compile FAILED, uncompiled",
+                          f"compiling took {compile_s[(variant, rep)]:.1f} s before the timing"]
+            notes.append(f"weights {backbone.weights_path.name if backbone.weights_path else 'untrained'}")
+            if not options:
+                notes.append(f"target: <= 40 ms and faster than classical ({c[0]:.1f} ms in this run)")
+            label = f", {options}" if options else f" (torch {torch.get_num_threads()} threads)"
+            out.append(BenchResult(f"lite predict 480x640 D=192, {rep}{label}", t[0], "ms", target=min(40.0, c[0]),
+                                   note="; ".join(notes)))
     for key, unit in (("1PE", "%"), ("2PE", "%"), ("MAE", "px")):
         out.append(BenchResult(f"classical {key} (official: invalid counts)", m["classical"][key], unit, note=where))
         out.append(BenchResult(f"SGBM {key} (official: invalid counts)", m["sgbm"][key], unit, note=where))

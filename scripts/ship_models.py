@@ -2,14 +2,16 @@
 
     python scripts/ship_models.py RUNS_DIR levstereo_core/models/lite [--merge] [--final] [--command TEXT]
 
-For every ``RUNS_DIR/<representation>_<variant>/best.pth`` (``--final``: ``final.pth``) it writes
-``<representation>_<variant>.pth`` (weights only, no optimizer state) and one ``provenance.json``: per model the
-data (recordings and simulator seeds), the training settings, the commit the code was at, the validation metrics
-of every epoch and of the shipped epoch.
+For every run ``RUNS_DIR/NAME/best.pth`` (``--final``: ``final.pth``) it writes ``NAME.pth`` (weights only, no
+optimizer state) and one ``provenance.json``: per model the data (recordings and simulator seeds), the training
+settings, the commit the code was at, the validation metrics of every epoch and of the shipped epoch. NAME is the
+shipped model's name, ``<representation>_<variant>`` or, at half width, ``<representation>_<variant>_half``
+(``levstereo_core.backbones.lite.shipped_name``).
 
 ``--merge`` keeps the existing ``provenance.json`` and replaces a model only when its run's best validation 1PE is
 lower than the shipped one's (on the same validation recordings); each replaced entry records its own commit and
-``--command``.
+``--command``. A run whose weights are already shipped byte for byte keeps its entry, so shipping an OUT again
+after training one more of its models leaves the provenance of the others as it was.
 
 ``--final`` ships each run's final weights, the end of its learning-rate schedule, instead of the epoch with the
 lowest validation 1PE, and with ``--merge`` replaces the shipped model whatever its validation 1PE. On the 38
@@ -35,6 +37,10 @@ def _commit() -> str:
         return out + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    return b.is_file() and a.stat().st_size == b.stat().st_size and a.read_bytes() == b.read_bytes()
 
 
 def _seeds(paths: list[str]) -> list[int]:
@@ -69,6 +75,9 @@ def main() -> int:
         else:
             chosen = min(validated, key=lambda e: e["validation"]["1PE"], default=None)
         old = provenance["models"].get(run.name) if args.merge else None
+        if old is not None and _same_file(run / weights, target / f"{run.name}.pth"):
+            print(f"{run.name}: already shipped, entry kept")
+            continue
         keep_shipped = old is not None and not args.final and (
             chosen is None or bool(old.get("validation") and old["validation"]["1PE"] <= chosen["validation"]["1PE"]))
         if keep_shipped:

@@ -47,10 +47,34 @@ def test_ship_models_ships_the_best_validation_epoch_or_with_final_the_last(tmp_
     assert (target / "mdes_bth.pth").read_bytes() == b"best"
     assert (entry["shipped_epoch"], entry["validation"]["1PE"], entry["selection"]) == (1, 30.0,
                                                                                         "lowest validation 1PE")
-    # --merge keeps a shipped model whose validation is better; --final replaces it with the run's last epoch
+    # --merge keeps a shipped model whose validation is better (the run trained on: new weights, the same 1PE);
+    # --final replaces it with the run's last epoch
+    (runs / "mdes_bth" / "best.pth").write_bytes(b"best, trained on")
     assert "kept the shipped model" in ship("--merge")
+    assert (target / "mdes_bth.pth").read_bytes() == b"best"
     ship("--merge", "--final", "--command", "again")
     entry = json.loads((target / "provenance.json").read_text())["models"]["mdes_bth"]
     assert (target / "mdes_bth.pth").read_bytes() == b"final"
     assert (entry["shipped_epoch"], entry["validation"]["1PE"], entry["selection"]) == (2, 33.0, "final epoch")
     assert entry["command"] == "again" and entry["replaced"]["shipped_epoch"] == 1
+
+
+def test_ship_models_keeps_the_entry_of_weights_already_shipped(tmp_path):
+    """Shipping an OUT again after one more of its runs finished leaves the others' provenance (their command)."""
+    script = Path(__file__).resolve().parent.parent / "scripts" / "ship_models.py"
+    runs, target = tmp_path / "runs", tmp_path / "models"
+    ship = lambda *extra: subprocess.run([sys.executable, str(script), str(runs), str(target), *extra],  # noqa: E731
+                                         capture_output=True, text=True, check=True).stdout
+    _fake_run(runs, "mdes_bth", {0: 40.0, 1: 30.0})
+    ship("--merge", "--final", "--command", "first")
+    _fake_run(runs, "mdes_vsh", {0: 40.0, 1: 28.0})
+    out = ship("--merge", "--final", "--command", "second")
+    models = json.loads((target / "provenance.json").read_text())["models"]
+    assert "mdes_bth: already shipped, entry kept" in out
+    assert (models["mdes_bth"]["command"], models["mdes_vsh"]["command"]) == ("first", "second")
+    # new weights under a shipped name are shipped again, with the new command
+    (runs / "mdes_bth" / "final.pth").write_bytes(b"final, trained on")
+    ship("--merge", "--final", "--command", "third")
+    models = json.loads((target / "provenance.json").read_text())["models"]
+    assert (target / "mdes_bth.pth").read_bytes() == b"final, trained on"
+    assert (models["mdes_bth"]["command"], models["mdes_vsh"]["command"]) == ("third", "second")

@@ -6,7 +6,8 @@ input resolution, never at full resolution.
 1. Input scaling: every channel of each stack is divided by its root mean square over the image, so the eight
    representations (counts, timestamps, normalised voxels …) reach the first layer at one scale.
 2. Feature tower shared by both views (both run as one batch): three stride-2 3×3 convolutions
-   (C → 16 → 24 → 32 channels, 1/2 → 1/4 → 1/8) with residual blocks at 1/4 and 1/8.
+   (C → 16 → 24 → 32 channels, 1/2 → 1/4 → 1/8) with residual blocks at 1/4 and 1/8. These are the channel
+   counts of the default width, ``full``; ``half`` halves every one of them (:data:`LITE_WIDTHS`).
 3. Cosine-similarity volume at 1/8 over ``max_disparity / 8`` candidates (24 for 192 px) times a learned
    temperature (10 at start), optionally modulated around the LiDAR hints (Guided), aggregated by 2D
    convolutions over ``[volume, left features]`` with dilated residual blocks, soft-argmax → disparity at 1/8.
