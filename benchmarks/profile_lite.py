@@ -7,7 +7,7 @@ input shape, in ms per forward (self CPU time, all threads).
 Random stacks (30 % non-zero values) with the shipped baseline weights of the representation, under inference
 mode; the median wall time of unprofiled forwards comes first. The profiler inflates some operators: at half width
 on one thread it put the two input layout copies (``aten::copy_``) at 13 ms each, and the same copy timed alone
-took 4 ms (docs/lite.md, "Half width").
+took 4 ms (docs/lite.md, "Memory layout").
 """
 from __future__ import annotations
 

@@ -97,6 +97,23 @@ def test_each_refusal_names_its_real_cause():
     assert "no events yet on right" in values["reason_refused_no_events"] and values["fusion_method"] == "none"
 
 
+def test_the_inference_time_is_broken_into_its_stages():
+    """Diagnostics and the closing summary say where a request's inference time went: slicing the histories, then
+    each stage of the pipeline in its order."""
+    server = _server()
+    _calibrate(server)
+    Feed().play(server, T0, 8)
+    assert isinstance(server.serve(T0 + 6 * PACKET_NS), Served)
+    values = dict(server.diagnostics().values)
+    stages = [k[len("stage_"):-len("_ms_p50")] for k in values if k.startswith("stage_") and k.endswith("_ms_p50")]
+    assert stages == ["window", "bth", "stack", "vsh", "concentration", "backbone"]
+    assert all(f"stage_{stage}_ms_p99" in values for stage in stages)
+    assert float(values["stage_backbone_ms_p50"]) > 0
+    # the stages are parts of the inference time (each value rounded to 0.1 ms)
+    assert sum(float(values[f"stage_{stage}_ms_p50"]) for stage in stages) <= float(values["inference_ms_p50"]) + 0.4
+    assert "; inference stages p50 (ms): window " in server.close()
+
+
 def test_a_full_queue_blames_inference_only_when_the_data_were_there():
     """Without data the requests that are pushed out of the queue were waiting for the data: that is the reason,
     not "inference cannot keep up" (the worker is not running here, so requests pile up)."""

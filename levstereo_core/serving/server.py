@@ -150,6 +150,8 @@ class FusionServer:
         self._ready = threading.Event()
         self._prepared: tuple | None = None  # (backbone, height, width) of the last preparation
         self.latency_ms, self.inference_ms, self.lag_ms = RollingStats(), RollingStats(), RollingStats()
+        # where the inference time goes: "window" (slicing both histories) and the pipeline's stages, in their order
+        self.stage_ms: dict[str, RollingStats] = {}
         self._last_served: dict = {}
         self._last_counts: dict = {}
         self._diag_wall = time.monotonic()
@@ -190,10 +192,11 @@ class FusionServer:
         c = self.counters.snapshot()
         _, inf50, inf99 = self.inference_ms.summary()
         _, lat50, lat99 = self.latency_ms.summary()
+        stages = ", ".join(f"{stage} {stats.summary()[1]:.1f}" for stage, stats in list(self.stage_ms.items()))
         return (f"served {c.get('requests_served', 0)} requests, refused {c.get('requests_refused', 0)}, "
                 f"fallbacks {c.get('fallbacks', 0)}; inference p50 {inf50:.0f} ms p99 {inf99:.0f} ms, request "
                 f"latency p50 {lat50:.0f} ms p99 {lat99:.0f} ms; packets lost {c.get('seq_gaps', 0)}, scans "
-                f"{c.get('scans', 0)}")
+                f"{c.get('scans', 0)}" + (f"; inference stages p50 (ms): {stages}" if stages else ""))
 
     def timer_failed(self, exc: BaseException) -> bool:
         """A timer's callback failed: True (stop the timer) at shutdown, else it is counted and the timer goes on."""
@@ -568,6 +571,7 @@ class FusionServer:
             # views; the history never overwrites a slice that is still referenced
             left = window_from_history(self._cams["left"].history, t_d_sensor, pipeline.config)
             right = window_from_history(self._cams["right"].history, t_d_sensor, pipeline.config)
+            window_ms = (time.perf_counter() - t0) * 1e3
             scan = self._scans.latest_at(t_d)
             hints = None if scan is None else HintMap(disparity=scan.disparity,
                                                       t_z=int(self._sync.to_sensor(scan.t_z)))
@@ -578,6 +582,7 @@ class FusionServer:
             self._count_refusal(refusal)
             return refusal
         self.inference_ms.add((time.perf_counter() - t0) * 1e3)
+        self._add_stage_times({"window": window_ms, **result.timings_ms})
         if result.fallback_reason:
             self.problem("fallbacks", f"t_d = {t_d / 1e9:.6f} s served without LiDAR ({result.method_requested} "
                                       f"→ none): {result.fallback_reason}")
@@ -586,6 +591,11 @@ class FusionServer:
         if self._publish is None or arrival is None:
             self._served(served, arrival)
         return served
+
+    def _add_stage_times(self, timings_ms: dict[str, float]) -> None:
+        for stage, ms in timings_ms.items():
+            if stage != "total":
+                self.stage_ms.setdefault(stage, RollingStats()).add(ms)
 
     def _served(self, served: Served, arrival: float | None) -> None:
         self.counters.add("requests_served")
@@ -627,6 +637,9 @@ class FusionServer:
                             ("request_lag_ms", self.lag_ms)):
             last, p50, p99 = stats.summary()
             values += [(f"{name}_last", f"{last:.1f}"), (f"{name}_p50", f"{p50:.1f}"), (f"{name}_p99", f"{p99:.1f}")]
+        for stage, stats in list(self.stage_ms.items()):
+            _, p50, p99 = stats.summary()
+            values += [(f"stage_{stage}_ms_p50", f"{p50:.1f}"), (f"stage_{stage}_ms_p99", f"{p99:.1f}")]
         values.append(("scan_age_ms", f"{scan_age:.1f}"))
         values += [("fusion_method", plan.method), ("fusion_representation", plan.fusion.representation),
                    ("backbone", plan.backbone)]
