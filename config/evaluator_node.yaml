@@ -4,7 +4,7 @@
 # start-up.
 evaluator_node:
   ros__parameters:
-    # --- evaluator.*: levstereo_ros.evaluator_node.EvaluatorConfig
+    # --- evaluator.*: levstereo_core.evaluation.online.EvaluatorConfig
     # a prediction matches the GT frame with the nearest stamp within this
     evaluator.tolerance_ns: 5000000
     # log the running means every this many scored frames (0: never)

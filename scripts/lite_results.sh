@@ -7,7 +7,7 @@
 # (pre-trained + fusion, retrained), with the LiDAR-offset sweep (3-100 ms) on mdes.
 #   bash scripts/lite_results.sh [OUT]      # OUT=out/lite_results; outputs copied to docs/results/lite/
 #   BACKBONES=lite bash scripts/lite_results.sh   # only lite (after new weights; classical does not change)
-#   BACKBONES=lite_half bash scripts/lite_results.sh   # the half-width lite models (mdes only: the ones shipped)
+#   BACKBONES=lite_half bash scripts/lite_results.sh   # the half-width lite models
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/env.sh
@@ -27,7 +27,7 @@ for scene in heldout31 heldout41; do  # two evaluations at a time (two cores)
   for backbone in $BACKBONES; do
     [ "$(jobs -rp | wc -l)" -ge 2 ] && wait -n
     width=()
-    [ "$backbone" = lite_half ] && width=(--lite-width half --representations mdes)
+    [ "$backbone" = lite_half ] && width=(--lite-width half)
     python -m levstereo_core eval "$OUT/bags/$scene" --backbone "${backbone%_half}" "${eval_args[@]}" "${width[@]}" \
         --out "$OUT/$scene/$backbone" > "$OUT/$scene.$backbone.log" 2>&1 &
   done

@@ -17,12 +17,16 @@
 #      the full-width model narrowed (16 epochs), then the baseline likewise (16 epochs; three training processes
 #      at once need more than this machine's 24 GiB); then into an eighth OUT the BTH and VSH models again, each
 #      from its own half-width weights (16 epochs), shipping final weights.
+#   9. the half-width histogram and voxel-grid models, the same way, two runs at a time, each pair into an OUT of
+#      its own: the histogram BTH and VSH models from the full-width models narrowed (16 epochs), then the
+#      voxel-grid ones, then the two baselines; then the BTH and VSH models of each again from their own
+#      half-width weights (16 epochs), shipping final weights.
 # Steps 2-4 replace a shipped model only when its validation 1PE is lower (scripts/ship_models.py --merge), steps
 # 5-8 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
 # when rerun. Measured here, step by step (docs/training.md): simulation about 25 min, train_models.sh 26 min, the
 # first four finetune steps 35, 40, 24 and 18 min, the next three 38, 44 and 24 min, then 65, 19, 30 and 25 min of
-# wall time, and step 8 85 min (two of its epochs slowed by swapping; without, about 50 min); about 8 h in all on 2
-# cores.
+# wall time, step 8 85 min (two of its epochs slowed by swapping; without, about 50 min) and step 9 88 min; about
+# 9.5 h in all on 2 cores.
 #
 #   bash scripts/remake_models.sh
 set -euo pipefail
@@ -50,3 +54,12 @@ half=(env OUT=out/finetune_half DATA=out/finetune_models/data SHIP=final WIDTH=h
 half2=(env OUT=out/finetune_half_round2 DATA=out/finetune_models/data SHIP=final WIDTH=half EPOCHS=16)
 "${half2[@]}" MODELS="mdes_bth" bash scripts/finetune_models.sh
 "${half2[@]}" MODELS="mdes_vsh" bash scripts/finetune_models.sh
+for round in "" _round2; do
+  for rep in histogram voxelgrid; do
+    "${half[@]}" OUT=out/finetune_half${round}_$rep MODELS="${rep}_bth ${rep}_vsh" bash scripts/finetune_models.sh
+  done
+  if [ -z "$round" ]; then
+    "${half[@]}" OUT=out/finetune_half_baselines MODELS="histogram_baseline voxelgrid_baseline" \
+        bash scripts/finetune_models.sh
+  fi
+done

@@ -1,5 +1,6 @@
-"""The shipped lite weights: present for mdes, histogram and voxel grid (baseline, BTH, VSH), small, with their
-provenance, trained on training seeds only, and far better than untrained weights on frames of the sample bag."""
+"""The shipped lite weights: present for mdes, histogram and voxel grid (baseline, BTH, VSH) at both widths, small,
+with their provenance, trained on training seeds only, and far better than untrained weights on frames of the
+sample bag."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -15,7 +16,7 @@ from levstereo_core.pipeline import FusionConfig
 from levstereo_core.training.scenes import FIRST_TRAINING_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED_MODELS = {"full": ("mdes", "histogram", "voxelgrid"), "half": ("mdes",)}  # width → representations
+SHIPPED_MODELS = {width: ("mdes", "histogram", "voxelgrid") for width in ("full", "half")}  # width → representations
 
 
 def test_every_model_is_shipped_with_its_provenance():

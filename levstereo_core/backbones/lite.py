@@ -58,8 +58,8 @@ class LiteConfig:
     fusion_method: str = param("none", "fusion method of the requests, used only by weights = auto to pick the "
                                "retrained model")
     fusion: str = param("none", "LiDAR fusion inside the network", choices=LITE_FUSIONS)
-    width: str = param("full", "network width: full, or half (half the channels: faster, less accurate; shipped "
-                       "weights for mdes only; docs/lite.md)", choices=tuple(LITE_WIDTHS))
+    width: str = param("full", "network width: full, or half (half the channels: faster, less accurate; "
+                       "docs/lite.md)", choices=tuple(LITE_WIDTHS))
     device: str = param("auto", "torch device: auto (CUDA when available), cpu, cuda or cuda:N")
     num_threads: int = param(0, "torch CPU threads (torch.set_num_threads, process-wide); 0 = leave as is")
     compile: bool = param(False, "run predict through torch.compile (inductor: needs a C++ compiler on CPU, triton "
