@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.nodes_ros import H, W, PacketTemplate, hint_image, prepare_run, random_dot_events
+from benchmarks.nodes_ros import PacketTemplate, prepare_run
+from benchmarks.random_dots import H, W, hint_image, random_dot_events
 from benchmarks.launch import NodeProcess, Peer
 
 EVENT_BYTES = 13  # one history slot: x, y uint16, t int64, p int8
@@ -104,7 +105,7 @@ def bench_load(duration_s: float, rate: float, log_dir: Path, domain: int, param
     from levstereo_core.events.codecs import make_encoder
     from levstereo_core.events import Events
     from levstereo_ros import qos
-    from benchmarks.nodes_ros import B, F
+    from benchmarks.random_dots import B, F
     from levstereo_ros.conversions import array_to_image, make_camera_info, stamp_to_ns
 
     params = {"fusion.method": "bth", **(params or {})}
