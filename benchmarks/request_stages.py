@@ -63,8 +63,9 @@ def main() -> None:
         t0 = time.perf_counter()
         result = pipeline.run(left, right, hints, t_d)
         rows.append({**result.timings_ms, "wall": (time.perf_counter() - t0) * 1e3})
-    print(f"{args.backbone} ({' '.join(args.param) or 'its defaults'}), {args.method}, {args.representation}, {len(left)} + {len(right)} "
-          f"events, {H}x{W}, torch {torch.get_num_threads()} threads: medians of {args.requests} requests")
+    options = " ".join(args.param) or "its defaults"
+    print(f"{args.backbone} ({options}), {args.method}, {args.representation}, {len(left)} + {len(right)} events, "
+          f"{H}x{W}, torch {torch.get_num_threads()} threads: medians of {args.requests} requests")
     print("| stage | ms |\n|---|---:|")
     for stage in rows[0]:
         print(f"| {stage} | {np.median([r[stage] for r in rows]):.2f} |")
