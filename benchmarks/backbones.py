@@ -384,7 +384,9 @@ def run(quick: bool = False) -> list[BenchResult]:
     timed_lite, compile_s = {}, {}  # (variant, representation) → backbone timed on the first frame
     for rep in TIMED_REPRESENTATIONS:
         for variant, (width, compile, _) in LITE_VARIANTS.items():
-            timed_lite[(variant, rep)] = backbone = _lite_backbone(rep, D, compile=compile, width=width)
+            # the plain full-width row times the backbone the accuracy rows use
+            backbone = lite[rep] if (width, compile) == ("full", False) else _lite_backbone(rep, D, compile, width)
+            timed_lite[(variant, rep)] = backbone
             if compile:
                 t0 = time.perf_counter()
                 backbone.prepare(H, W)

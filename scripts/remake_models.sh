@@ -54,12 +54,9 @@ half=(env OUT=out/finetune_half DATA=out/finetune_models/data SHIP=final WIDTH=h
 half2=(env OUT=out/finetune_half_round2 DATA=out/finetune_models/data SHIP=final WIDTH=half EPOCHS=16)
 "${half2[@]}" MODELS="mdes_bth" bash scripts/finetune_models.sh
 "${half2[@]}" MODELS="mdes_vsh" bash scripts/finetune_models.sh
-for round in "" _round2; do
-  for rep in histogram voxelgrid; do
-    "${half[@]}" OUT=out/finetune_half${round}_$rep MODELS="${rep}_bth ${rep}_vsh" bash scripts/finetune_models.sh
-  done
-  if [ -z "$round" ]; then
-    "${half[@]}" OUT=out/finetune_half_baselines MODELS="histogram_baseline voxelgrid_baseline" \
-        bash scripts/finetune_models.sh
-  fi
-done
+"${half[@]}" OUT=out/finetune_half_histogram MODELS="histogram_bth histogram_vsh" bash scripts/finetune_models.sh
+"${half[@]}" OUT=out/finetune_half_voxelgrid MODELS="voxelgrid_bth voxelgrid_vsh" bash scripts/finetune_models.sh
+"${half[@]}" OUT=out/finetune_half_baselines MODELS="histogram_baseline voxelgrid_baseline" \
+    bash scripts/finetune_models.sh
+"${half[@]}" OUT=out/finetune_half_round2_histogram MODELS="histogram_bth histogram_vsh" bash scripts/finetune_models.sh
+"${half[@]}" OUT=out/finetune_half_round2_voxelgrid MODELS="voxelgrid_bth voxelgrid_vsh" bash scripts/finetune_models.sh

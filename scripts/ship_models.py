@@ -21,6 +21,7 @@ where the learning rate is near zero, so picking the lowest one mostly picks noi
 from __future__ import annotations
 
 import argparse
+import filecmp
 import json
 import re
 import shutil
@@ -37,10 +38,6 @@ def _commit() -> str:
         return out + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    return b.is_file() and a.stat().st_size == b.stat().st_size and a.read_bytes() == b.read_bytes()
 
 
 def _seeds(paths: list[str]) -> list[int]:
@@ -75,7 +72,8 @@ def main() -> int:
         else:
             chosen = min(validated, key=lambda e: e["validation"]["1PE"], default=None)
         old = provenance["models"].get(run.name) if args.merge else None
-        if old is not None and _same_file(run / weights, target / f"{run.name}.pth"):
+        shipped_file = target / f"{run.name}.pth"
+        if old is not None and shipped_file.is_file() and filecmp.cmp(run / weights, shipped_file, shallow=False):
             print(f"{run.name}: already shipped, entry kept")
             continue
         keep_shipped = old is not None and not args.final and (

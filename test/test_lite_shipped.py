@@ -3,6 +3,7 @@ with their provenance, trained on training seeds only, and far better than untra
 sample bag."""
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 from pathlib import Path
 
@@ -10,20 +11,21 @@ import pytest
 
 from levstereo_core.backbones import make_backbone
 from levstereo_core.backbones.lite import MODELS_DIR, SHIPPED_VARIANTS, provenance, shipped_name, shipped_path
+from levstereo_core.backbones.nn.lite_net import LITE_WIDTHS
 from levstereo_core.evaluation.runner import evaluate_cell, select_frames
 from levstereo_core.evaluation.sources import open_source
 from levstereo_core.pipeline import FusionConfig
 from levstereo_core.training.scenes import FIRST_TRAINING_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED_MODELS = {width: ("mdes", "histogram", "voxelgrid") for width in ("full", "half")}  # width → representations
+SHIPPED_REPRESENTATIONS = ("mdes", "histogram", "voxelgrid")  # at every width
 
 
 def test_every_model_is_shipped_with_its_provenance():
     models = provenance()["models"]
     total = 0
-    for width, representations in SHIPPED_MODELS.items():
-        for rep, variant in ((r, v) for r in representations for v in SHIPPED_VARIANTS):
+    for width in LITE_WIDTHS:
+        for rep, variant in itertools.product(SHIPPED_REPRESENTATIONS, SHIPPED_VARIANTS):
             path = shipped_path(rep, variant, width)
             assert path.is_file(), path
             total += path.stat().st_size
