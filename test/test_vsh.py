@@ -268,6 +268,16 @@ def test_bracket_pass_matches_its_numpy_reference(rng):
     assert counts[4] == counts[5] == 10_000
 
 
+def test_lowest_set_byte_matches_a_byte_scan(rng):
+    """_lowest_set_byte (the bracket copy's jump to the next membership) against numpy's first non-zero byte."""
+    memberships = rng.integers(0, 4, size=(5000, 8)).astype(np.uint8)
+    memberships[rng.random(memberships.shape) < 0.7] = 0
+    memberships[memberships.sum(axis=1) == 0, rng.integers(0, 8)] = 3
+    for row in memberships:
+        word = row.view(np.uint64)[0]
+        assert vsh_module._lowest_set_byte(word) == int(np.flatnonzero(row)[0])
+
+
 def test_range_and_sweep_kernels_match_numpy_references(rng):
     """_minmax_keys, _key_float, _gather_nonzero, _prepare_sweep against numpy; _sweep_channels on one channel
     group against the hint-by-hint reference (the other channels untouched)."""

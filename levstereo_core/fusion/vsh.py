@@ -172,7 +172,19 @@ def _exact_nonzero_percentiles(flat: np.ndarray, low: float, high: float) -> tup
     return lo, hi
 
 
-_SELECT_CHUNK = 4096  # values per chunk of the bracket pass: its membership words stay in the L1 cache
+_SELECT_CHUNK = 4096  # values per chunk of the bracket pass: its membership bytes stay in the L1 cache
+_BYTE_LSB = np.uint64(0x0101010101010101)  # the lowest bit of each byte of a 64-bit word
+
+
+@kernel
+def _lowest_set_byte(word):
+    """The index (0–7) of the lowest non-zero byte of ``word`` (uint64, not zero) whose value uses bits 0–1
+    only: the count of the bytes wholly below its lowest set bit (a multiply adds up their marker bits). Byte
+    ``k`` of a uint8 array viewed as uint64 is bits ``8k … 8k + 7`` on little-endian machines (x86-64, aarch64:
+    every ROS 2 tier-1 platform)."""
+    lowest_bit = word & (~word + np.uint64(1))
+    below = (lowest_bit - np.uint64(1)) >> np.uint64(1)
+    return np.int64(((below & _BYTE_LSB) * _BYTE_LSB) >> np.uint64(56))
 
 
 @kernel
@@ -182,17 +194,19 @@ def _bracket_pass(flat, low_from, low_to, high_from, high_to, low_values, high_v
     ``[high_from, high_to]``), and copies the values of the two brackets into ``low_values`` / ``high_values``
     (as many as fit: a count above the capacity means the copy is incomplete).
 
-    The counts are one vectorised loop per chunk, which also stores a membership word per value (bit 0: low
-    bracket, bit 1: high bracket; int32 like the counts, so no narrowing in the vector loop); the brackets are
-    narrow, so the copy then reads the memberships eight at a time and visits only the few groups not zero.
+    Per chunk, one vectorised loop does the counts (int32 reductions) and stores a membership byte per value
+    (bit 0: low bracket, bit 1: high bracket); the copy then reads the memberships eight at a time and visits
+    only the set bytes of the few words not zero, without branches. Zeros are left out in the copy, not in the
+    vectorised loop: a zero test there stops it vectorising, and a bracket holds zero only when a percentile of
+    the non-zero values lies next to it (docs/performance.md).
     """
     n = flat.shape[0]
-    member = np.zeros(_SELECT_CHUNK, np.int32)
-    words = member.view(np.uint64)  # two memberships per word
+    member = np.zeros(_SELECT_CHUNK, np.uint8)
+    words = member.view(np.uint64)
     nonzero = nan = below_low = below_high = 0
     n_low = n_high = 0
-    cap_low = low_values.shape[0]
-    cap_high = high_values.shape[0]
+    last_low = low_values.shape[0] - 1
+    last_high = high_values.shape[0] - 1
     for start in range(0, n, _SELECT_CHUNK):
         m = min(_SELECT_CHUNK, n - start)
         chunk = flat[start:start + m]
@@ -200,32 +214,29 @@ def _bracket_pass(flat, low_from, low_to, high_from, high_to, low_values, high_v
         c_nonzero = c_nan = c_low = c_high = np.int32(0)
         for i in range(m):
             v = chunk[i]
-            nz = np.int32(v != 0)
-            c_nonzero = np.int32(c_nonzero + nz)
+            c_nonzero = np.int32(c_nonzero + np.int32(v != 0))
             c_nan = np.int32(c_nan + np.int32(v != v))
             c_low = np.int32(c_low + np.int32(v < low_from))
             c_high = np.int32(c_high + np.int32(v < high_from))
-            in_low = np.int32(v >= low_from) & np.int32(v <= low_to)
-            in_high = np.int32(v >= high_from) & np.int32(v <= high_to)
-            member[i] = np.int32(np.int32(in_low | np.int32(in_high << np.int32(1))) & np.int32(-nz))
+            member[i] = (np.uint8((v >= low_from) & (v <= low_to))
+                         + np.uint8(2) * np.uint8((v >= high_from) & (v <= high_to)))
         nonzero += c_nonzero
         nan += c_nan
         below_low += c_low
         below_high += c_high
         member[m:] = 0  # the last chunk: no stale memberships after it
-        for g in range((m + 7) // 8):  # eight memberships (four 64-bit words) at a time
-            if (words[4 * g] | words[4 * g + 1] | words[4 * g + 2] | words[4 * g + 3]) == 0:
-                continue
-            for i in range(8 * g, min(8 * g + 8, m)):
-                bits = member[i]
-                if bits & 1:
-                    if n_low < cap_low:
-                        low_values[n_low] = chunk[i]
-                    n_low += 1
-                if bits & 2:
-                    if n_high < cap_high:
-                        high_values[n_high] = chunk[i]
-                    n_high += 1
+        for g in range((m + 7) // 8):
+            word = words[g]
+            while word != 0:
+                i = 8 * g + _lowest_set_byte(word)
+                word &= ~(np.uint64(0xFF) << np.uint64(8 * (i - 8 * g)))
+                v = chunk[i]
+                bits = np.int64(member[i]) * np.int64(v != 0)
+                # written unconditionally, counted by membership; past the capacity the last slot is reused
+                low_values[min(n_low, last_low)] = v
+                high_values[min(n_high, last_high)] = v
+                n_low += bits & 1
+                n_high += bits >> 1
     return nonzero, nan, below_low, below_high, n_low, n_high
 
 
