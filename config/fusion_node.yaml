@@ -42,6 +42,8 @@ fusion_node:
     inbox_capacity: 1000
     # packets per camera decoded together when ingestion is behind
     ingest_batch: 64
+    # the ingest thread, woken by a packet, waits this long (wall) for more before decoding them together: per packet, a batch of a few costs about half the interpreter time of one alone, and events reach the histories at most this much later (0: decode each packet at once)
+    ingest_coalesce_ms: 5.0
     # a repeated warning is logged at most once per this many seconds
     warn_period_s: 5.0
     # run one tiny request at start-up so the numba kernels are loaded before serving

@@ -205,6 +205,34 @@ def test_threads_serve_requests_and_publish():
     assert not any(t.is_alive() for t in threading.enumerate() if t.name in ("inference", "ingest"))
 
 
+@pytest.mark.parametrize("coalesce_ms", [0.0, 200.0])
+def test_the_ingest_thread_decodes_packets_that_arrive_together_in_one_batch(coalesce_ms):
+    """Woken by a packet, the ingest thread waits ingest_coalesce_ms for more and decodes them together (fewer,
+    larger batches: less interpreter time per packet); with 0 it takes each packet as it comes."""
+    server = _server("none", ingest_coalesce_ms=coalesce_ms)
+    batches = []
+    ingest = server.ingest
+    server.ingest = lambda side, raws: (batches.append((side, len(raws))), ingest(side, raws))
+    server.start()
+    try:
+        _calibrate(server)
+        feed = Feed()
+        server.packet("left", feed.packet("left", T0))
+        time.sleep(0.05)  # the thread has woken by now: without coalescing it has taken the first packet alone
+        for k in range(1, 4):
+            server.packet("left", feed.packet("left", T0 + k * PACKET_NS))
+        deadline = time.monotonic() + 30
+        while server.counters.get("packets_left") < 4:
+            assert time.monotonic() < deadline, batches
+            time.sleep(0.01)
+    finally:
+        server.close()
+    if coalesce_ms:
+        assert batches == [("left", 4)]
+    else:
+        assert batches[0] == ("left", 1) and sum(n for _, n in batches) == 4
+
+
 def test_the_backbone_is_prepared_once_per_size_on_the_inference_thread():
     prepared = []
 

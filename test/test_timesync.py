@@ -36,6 +36,28 @@ def test_offset_is_the_lower_envelope_under_jitter(rng):
     assert sync.stats.accepted == 3000 and sync.stats.rejected == 0
 
 
+def test_the_fit_is_redone_only_when_a_bucket_changes(rng):
+    """A sample that does not lower its bucket's minimum leaves the buckets, and so the fit, as they were: the
+    estimate is the same sample for sample as with a refit after every sample (the ingest thread's per-packet cost)."""
+    sensor, stamps = simulate(rng, 3000, drift_ppm=50.0, spike_every=97)
+    lazy, eager = ClockSync(), ClockSync()
+    fits = {"lazy": 0}
+    lazy_fit = lazy._fit
+
+    def counted():
+        fits["lazy"] += 1
+        lazy_fit()
+
+    lazy._fit = counted
+    for s, t in zip(stamps, sensor):
+        a = lazy.observe(int(s), int(t))
+        b = eager.observe(int(s), int(t))
+        eager._fit()  # the old behaviour: a refit after every accepted sample
+        assert (a.accepted, a.offset_ns) == (b.accepted, b.offset_ns)
+        assert (lazy.offset_at(int(t)), lazy.drift_ppm) == (eager.offset_at(int(t)), eager.drift_ppm)
+    assert fits["lazy"] < len(sensor) / 10
+
+
 def test_drift_is_tracked(rng):
     sync = ClockSync(TimeSyncConfig(window_ns=2000 * MS, buckets=8))
     sensor, stamps = simulate(rng, 6000, drift_ppm=100.0, mean_jitter=MS)

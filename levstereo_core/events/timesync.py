@@ -230,8 +230,9 @@ class ClockSync:
             self._buckets.append([key, rel_o, rel_t])
         else:  # same bucket (or a stamp slightly out of order): keep the minimum
             b = self._buckets[-1]
-            if rel_o < b[1]:
-                b[1], b[2] = rel_o, rel_t
+            if rel_o >= b[1]:
+                return  # the buckets are unchanged, and so is the fit (a function of them only)
+            b[1], b[2] = rel_o, rel_t
         newest = self._buckets[-1][0]
         while self._buckets[0][0] <= newest - self.config.buckets:
             self._buckets.popleft()

@@ -65,6 +65,10 @@ class ServerConfig:
     inbox_capacity: int = param(1000, "packets per camera waiting for the ingest thread; beyond, best-effort "
                                 "streams drop the oldest (counted), reliable streams hold the publisher back")
     ingest_batch: int = param(64, "packets per camera decoded together when ingestion is behind")
+    ingest_coalesce_ms: float = param(5.0, "the ingest thread, woken by a packet, waits this long (wall) for more "
+                                      "before decoding them together: per packet, a batch of a few costs about "
+                                      "half the interpreter time of one alone, and events reach the histories "
+                                      "at most this much later (0: decode each packet at once)")
     warn_period_s: float = param(5.0, "a repeated warning is logged at most once per this many seconds")
     warm_up: bool = param(True, "run one tiny request at start-up so the numba kernels are loaded before serving")
     inference_nice: int = param(0, "nice increment of the inference thread (and the work-sharing helper thread "
@@ -263,11 +267,17 @@ class FusionServer:
     def _ingest_loop(self) -> None:
         """Ingest thread: drain the inboxes in batches → parse → decode (runs) → clock sync → rectify → history."""
         batch = max(1, self.config.ingest_batch)
+        coalesce_s = max(0.0, self.config.ingest_coalesce_ms) / 1000.0
         while not self._stop.is_set():
             with self._inbox_cv:
                 if not any(self._inbox.values()):
                     self._inbox_cv.wait(timeout=0.1)
                     continue
+                coalesce = coalesce_s and max(len(box) for box in self._inbox.values()) < batch
+            if coalesce:
+                # a plain sleep, not a wait on the inbox: the callbacks append meanwhile without waking this thread
+                self._stop.wait(coalesce_s)
+            with self._inbox_cv:
                 batches = {side: [box.popleft() for _ in range(min(len(box), batch))]
                            for side, box in self._inbox.items()}
                 self._inbox_cv.notify_all()  # room again (a reliable-stream callback may be waiting)
