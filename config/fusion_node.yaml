@@ -13,8 +13,10 @@ fusion_node:
     backbone: "classical"
     # frame_id of the outputs (empty: the left camera info's)
     frame_id: ""
-    # QoS reliability of the stream subscriptions (events, camera infos, LiDAR): best_effort = sensor data, matches any publisher; reliable = lossless from a reliable publisher (replay_node) (one of: best_effort, reliable)
+    # QoS reliability of the event and camera-info subscriptions: best_effort = sensor data, matches any publisher; reliable = lossless from a reliable publisher (replay_node) (one of: best_effort, reliable)
     stream_reliability: "best_effort"
+    # QoS reliability of the LiDAR subscription: matched = reliable while every publisher offers it, else best effort (which loses large messages under load); best_effort; reliable (one of: matched, best_effort, reliable)
+    lidar_reliability: "matched"
     # subscription queue of each event topic
     event_queue_depth: 500
     # period of /diagnostics

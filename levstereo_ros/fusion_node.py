@@ -43,9 +43,10 @@ from levstereo_ros.conversions import (ConversionError, array_to_image, cloud_fi
                                        make_disparity_image, packet_fields, parse_event_packet, stamp_to_ns)
 from levstereo_ros.depth_output import DepthOutput
 from levstereo_ros.hints import HintError, HintProjector
+from levstereo_ros.matched_subscription import lidar_subscription
 from levstereo_ros.params import LiveParameters, declare_section
 from levstereo_ros.runtime import run
-from levstereo_ros.timers import ThreadTimer, missed_ticks
+from levstereo_ros.timers import ThreadTimer, missed_ticks, reporting_timer
 
 
 @dataclass(frozen=True)
@@ -59,9 +60,12 @@ class FusionNodeConfig:
                           "new backbone's parameters and loads it (a learned network takes seconds)",
                           choices=BACKBONE_NAMES)
     frame_id: str = param("", "frame_id of the outputs (empty: the left camera info's)")
-    stream_reliability: str = param("best_effort", "QoS reliability of the stream subscriptions (events, camera "
-                                    "infos, LiDAR): best_effort = sensor data, matches any publisher; reliable = "
-                                    "lossless from a reliable publisher (replay_node)", choices=qos.STREAM_RELIABILITY)
+    stream_reliability: str = param("best_effort", "QoS reliability of the event and camera-info subscriptions: "
+                                    "best_effort = sensor data, matches any publisher; reliable = lossless from a "
+                                    "reliable publisher (replay_node)", choices=qos.STREAM_RELIABILITY)
+    lidar_reliability: str = param("matched", "QoS reliability of the LiDAR subscription: matched = reliable while "
+                                   "every publisher offers it, else best effort (which loses large messages under "
+                                   "load); best_effort; reliable", choices=qos.LIDAR_RELIABILITY)
     event_queue_depth: int = param(qos.EVENT_QUEUE_DEPTH, "subscription queue of each event topic")
     diagnostics_period_s: float = param(1.0, "period of /diagnostics")
     gil_switch_interval_ms: float = param(0.5, "Python's thread switch interval (sys.setswitchinterval): short, so "
@@ -112,10 +116,12 @@ class FusionNode(Node):
                                      ev_qos, callback_group=MutuallyExclusiveCallbackGroup(), raw=True)
             self.create_subscription(CameraInfo, f"camera/{side}/camera_info",
                                      lambda m, s=side: self._on_camera_info(s, m), info_qos, callback_group=self._misc)
-        if self.cfg.hints_source == "hints":
-            self.create_subscription(Image, "lidar/hints", self._on_hint_image, info_qos, callback_group=lidar)
-        elif self.cfg.hints_source == "points":
-            self.create_subscription(PointCloud2, "lidar/points", self._on_points, info_qos, callback_group=lidar)
+        if self.cfg.hints_source != "none":  # with lossless streams, a matched LiDAR subscription starts reliable
+            self._lidar_sub = lidar_subscription(self, self.cfg.lidar_reliability, *(
+                (Image, "lidar/hints", self._on_hint_image) if self.cfg.hints_source == "hints" else
+                (PointCloud2, "lidar/points", self._on_points)), callback_group=lidar,
+                start_reliable=self.cfg.stream_reliability == "reliable")
+        if self.cfg.hints_source == "points":
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, qos.tf_static_qos(),
                                      callback_group=self._misc)
         # disparity/request is offered once the server is warm: a requester that waits for its subscriber (as
@@ -127,13 +133,12 @@ class FusionNode(Node):
         self._pub_color = self.create_publisher(Image, "disparity/image_color", qos.result_qos(10))
         self._depth_out = DepthOutput(self, self.server.counters)  # depth, points2: computed only while subscribed
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos.result_qos(10))
-        # Timers on the steady clock run in threads of their own: on the executor, a packet flood delays them
-        # (measured: a 10 Hz timer made 95 of 600 requests). The request timer on a simulated clock stays on the
-        # executor, which also delivers /clock. Every timer counts the ticks it missed.
+        # Steady-clock timers run in threads of their own (levstereo_ros/timers.py); the request timer on a simulated
+        # clock stays on the executor, which also delivers /clock. Every timer counts the ticks it missed.
         self._request_timer = None
         self._ros_timer_next_due: int | None = None
-        self._diag_timer = self._thread_timer("diagnostics", self.cfg.diagnostics_period_s,
-                                              self._publish_diagnostics, "diagnostics_ticks_missed")
+        self._diag_timer = reporting_timer("diagnostics", self.cfg.diagnostics_period_s, self._publish_diagnostics,
+                                           self.problem, "diagnostics_ticks_missed", self.server.timer_failed)
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-max(
                 1, server_cfg.time_jump_threshold_ns)), on_clock_change=False), post_callback=self._on_clock_jump)
@@ -182,17 +187,8 @@ class FusionNode(Node):
         if self.get_parameter("use_sim_time").value:
             self._request_timer = self.create_timer(1.0 / rate_hz, self._on_ros_timer, callback_group=self._misc)
         else:
-            self._request_timer = self._thread_timer("request", 1.0 / rate_hz, self._on_timer,
-                                                     "timer_ticks_missed").start()
-
-    def _thread_timer(self, what: str, period_s: float, callback, missed_key: str) -> ThreadTimer:
-        """A steady-clock timer on a thread of its own; missed ticks are counted under ``missed_key`` and logged."""
-        def report(n: int, late_s: float) -> None:
-            self.problem(missed_key, f"{what} timer: {n} tick(s) of {period_s * 1e3:.0f} ms missed (the callback "
-                                     f"came {late_s * 1e3:.0f} ms late: the process is short of CPU or the "
-                                     f"callback is slow)", n)
-
-        return ThreadTimer(f"{what}-timer", period_s, callback, on_missed=report, on_error=self.server.timer_failed)
+            self._request_timer = reporting_timer("request", 1.0 / rate_hz, self._on_timer, self.problem,
+                                                  "timer_ticks_missed", self.server.timer_failed).start()
 
     def _offer_requests(self) -> None:
         if self.server.ready and not self._offer_timer.is_canceled():

@@ -50,6 +50,7 @@ def stream_publisher_qos(depth: int = EVENT_QUEUE_DEPTH) -> QoSProfile:
 
 
 STREAM_RELIABILITY = ("best_effort", "reliable")
+LIDAR_RELIABILITY = ("matched", *STREAM_RELIABILITY)  # matched: levstereo_ros.matched_subscription
 
 
 def stream_qos(reliability: str = "best_effort", depth: int = 5) -> QoSProfile:

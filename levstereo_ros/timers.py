@@ -7,6 +7,7 @@ ticks it misses are skipped silently (rcl fires once for all the periods that pa
 - :class:`ThreadTimer` — a callback every ``period_s`` of the steady clock in a thread of its own: the executor's
   backlog cannot delay it. Ticks it still misses (its own callback ran longer than a period, or the process
   got no CPU) are skipped the way rcl skips them and reported to ``on_missed``.
+- :func:`reporting_timer` — a :class:`ThreadTimer` whose missed ticks become a node's counted, logged problem.
 - :func:`missed_ticks` — the same count for an rclpy timer (the one on a simulated clock stays on the
   executor, which also delivers that clock), from the next due times rcl reports in two successive callbacks.
 """
@@ -88,3 +89,14 @@ class ThreadTimer:
                     return
             self.ticks += 1
             next_due = due + period
+
+
+def reporting_timer(what: str, period_s: float, callback: Callable[[], None], problem, missed_key: str,
+                    on_error: Callable[[BaseException], bool]) -> ThreadTimer:
+    """A steady-clock timer ``<what>-timer`` on a thread of its own whose missed ticks are reported as
+    ``problem(missed_key, text, n)`` (a node's counted, throttled warning)."""
+    def report(n: int, late_s: float) -> None:
+        problem(missed_key, f"{what} timer: {n} tick(s) of {period_s * 1e3:.0f} ms missed (the callback came "
+                            f"{late_s * 1e3:.0f} ms late: the process is short of CPU or the callback is slow)", n)
+
+    return ThreadTimer(f"{what}-timer", period_s, callback, on_missed=report, on_error=on_error)
