@@ -100,6 +100,18 @@ def test_matches_reference_on_random_maps(rng):
         np.testing.assert_array_equal(occlusion_heuristic(d), _reference_mask(d))
 
 
+def test_matches_reference_with_rings_and_wide_windows(rng):
+    """LiDAR-like rows of hints across several 16-pixel occupancy blocks, and windows wider than a block."""
+    d = np.zeros((30, 100), np.float32)
+    for row in range(1, 30, 4):  # rings: every 4th row, hints every 1-3 pixels, depth edges between segments
+        cols = np.cumsum(rng.integers(1, 4, 60))
+        cols = cols[cols < 100]
+        d[row, cols] = np.repeat(rng.uniform(2, 30, 6), -(-cols.size // 6))[:cols.size]
+    for rx, ry in ((9, 7), (33, 5), (1, 1)):
+        cfg = OcclusionConfig(window_x=rx, window_y=ry)
+        np.testing.assert_array_equal(occlusion_heuristic(d, cfg), _reference_mask(d, rx=rx, ry=ry), err_msg=str(rx))
+
+
 def test_scratch_is_clean_between_calls(rng):
     d1 = np.where(rng.random((24, 40)) < 0.3, rng.uniform(0.5, 25, (24, 40)), 0).astype(np.float32)
     d2 = np.where(rng.random((24, 40)) < 0.3, rng.uniform(0.5, 25, (24, 40)), 0).astype(np.float32)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,14 +44,28 @@ class OcclusionConfig:
     threshold: float = param(1.0, "th: rejection threshold on the disparity excess (official call passes 1)")
 
 
+_BLOCK_SHIFT = 4  # the occupancy grid counts warped hints per 16 pixels of a row
+
+
+class Scratch(NamedTuple):
+    """The occlusion test's per-thread grids (see :func:`_visible`)."""
+
+    omega: np.ndarray  # (H, W) float32: the warped hints' disparities (the right-view z-buffer)
+    owner: np.ndarray  # (H, W) int32: which hint holds each warped pixel
+    blocks: np.ndarray  # (H, ceil(W / 16)) int32: warped hints per 16 pixels of a row
+
+
 @kernel
-def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, omega, owner, keep):
+def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, scratch, keep):
     """keep[i] = hint i survives the heuristic.
 
-    Scratch grids (H, W): ``omega`` float32 must be all zero on entry and is all zero again on return (only
-    the warped hint pixels are written, and they are cleared at the end); ``owner`` int32 needs no
-    initialisation.
+    ``scratch`` (:class:`Scratch`): ``omega`` (H, W) float32 and ``blocks`` (H, ceil(W / 16)) int32 must be all zero
+    on entry and are all zero again on return (only the warped hint pixels and their blocks are written, and cleared at the
+    end); ``owner`` (H, W) int32 needs no initialisation. ``blocks`` counts the warped hints per 16 pixels of a
+    row, so the window scan of step 2 skips the rows of a window that hold none (most of them: hints are sparse)
+    without reading their pixels; a skipped pixel is zero and could not be rejected, so the mask is the same.
     """
+    omega, owner, blocks = scratch.omega, scratch.owner, scratch.blocks
     n = xs.shape[0]
     # 1. forward warp with a max z-buffer on disparity
     xr = np.empty(n, dtype=np.int64)
@@ -61,6 +76,8 @@ def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, omega, own
         if x_r >= 0 and x_r <= width - 1:
             y = ys[i]
             if omega[y, x_r] < ds[i]:
+                if omega[y, x_r] == 0:
+                    blocks[y, x_r >> _BLOCK_SHIFT] += 1
                 omega[y, x_r] = ds[i]
                 owner[y, x_r] = i
     # winners: the hint whose value is stored at its right pixel
@@ -90,6 +107,13 @@ def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, omega, own
         x_lo = max(x_r - hx, 0)
         x_hi = min(x_r + hx, width - 1)
         for qy in range(y_lo, y_hi + 1):
+            occupied = False
+            for b in range(x_lo >> _BLOCK_SHIFT, (x_hi >> _BLOCK_SHIFT) + 1):
+                if blocks[qy, b] != 0:
+                    occupied = True
+                    break
+            if not occupied:
+                continue
             for qx in range(x_lo, x_hi + 1):
                 bg = omega[qy, qx]
                 if bg > 0 and bg < fg:
@@ -104,16 +128,18 @@ def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, omega, own
         x_r = xr[i]
         if x_r >= 0 and x_r <= width - 1:
             omega[ys[i], x_r] = 0.0
+            blocks[ys[i], x_r >> _BLOCK_SHIFT] = 0
 
 
 _scratch = threading.local()
 
 
 def _scratch_grids(height: int, width: int):
-    """Per-thread zeroed scratch grids, reused across calls (the kernel leaves them zeroed)."""
+    """Per-thread scratch grids (omega, owner, blocks), reused across calls (the kernel leaves them zeroed)."""
     grids = getattr(_scratch, "grids", None)
-    if grids is None or grids[0].shape != (height, width):
-        grids = (np.zeros((height, width), np.float32), np.empty((height, width), np.int32))
+    if grids is None or grids.omega.shape != (height, width):
+        blocks = np.zeros((height, -(-width >> _BLOCK_SHIFT)), np.int32)
+        grids = Scratch(np.zeros((height, width), np.float32), np.empty((height, width), np.int32), blocks)
         _scratch.grids = grids
     return grids
 
@@ -142,9 +168,9 @@ def visible_hints(xs, ys, ds, height: int, width: int, config: OcclusionConfig |
     keep = np.empty(xs.shape[0], dtype=np.bool_)
     if xs.shape[0] == 0:
         return keep
-    omega, owner = _scratch_grids(int(height), int(width))
+    grids = _scratch_grids(int(height), int(width))
     _visible(xs, ys, ds, int(height), int(width), int(config.window_x), int(config.window_y),
-             float(config.slope), float(config.weight_x), float(config.threshold), omega, owner, keep)
+             float(config.slope), float(config.weight_x), float(config.threshold), grids, keep)
     return keep
 
 
