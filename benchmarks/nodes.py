@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -16,6 +17,13 @@ from pathlib import Path
 from benchmarks.timing import BenchResult
 
 SHM_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_shm.xml"
+
+
+def summary_count(summary: str, name: str) -> int:
+    """A count from fusion_node's shutdown summary ("served 151 requests, ..., packets lost 0, scans 200; ..."), or
+    -1 when the summary does not have it."""
+    found = re.search(rf"\b{name} (\d+)", summary)
+    return int(found.group(1)) if found else -1
 
 
 def run_json_subprocess(cmd: list[str], what: str, timeout_s: float) -> dict:
@@ -71,11 +79,12 @@ def run(quick: bool) -> list[BenchResult]:
     for label, params in (("lite", LITE_REALTIME), ("lite, lite.compile", LITE_REALTIME_COMPILED)):
         load = os.getloadavg()
         lite = _run("realtime", quick, 900, params)
-        note = (f"lite + BTH, 2 x 5 Mev/s, 640x480, timer {params['rate_hz']:g} Hz for {lite['duration_s']:.0f} s, "
-                f"load average before the run {load[0]:.1f}")
-        results.append(BenchResult(f"real-time replay, {label}: disparities served per second",
-                                   lite["disparities"] / lite["duration_s"], "1/s", target=15.0,
-                                   higher_is_better=True, note=note))
+        fused = lite["disparities"] - max(0, lite["fallbacks"])  # served without LiDAR: not lite + BTH
+        note = (f"lite + BTH, 2 x 5 Mev/s, 640x480, timer {params['rate_hz']:g} Hz for {lite['duration_s']:.0f} s; "
+                f"{lite['disparities']} served, {lite['fallbacks']} of them without LiDAR (not counted), "
+                f"{lite['scans']} hint images received; load average before the run {load[0]:.1f}")
+        results.append(BenchResult(f"real-time replay, {label}: disparities served per second with BTH",
+                                   fused / lite["duration_s"], "1/s", target=15.0, higher_is_better=True, note=note))
         results.append(BenchResult(f"real-time replay, {label}: request latency p99", lite["lag_p99_ms"], "ms",
                                    target=150.0, note=f"t_d to publish, {lite['disparities']} disparities"))
         results.append(BenchResult(f"real-time replay, {label}: packets lost", float(lite["packets_lost"]),

@@ -8,7 +8,8 @@
 - ``realtime``: two 5 Mev/s streams (1 ms mono packets of 5 000 events, stamped with the wall clock) are
   published in real time to a fusion_node with default parameters (10 Hz timer, best-effort streams, hint
   images at 10 Hz); reported: request lag (receipt time − t_d) over the first and last third of the run,
-  requests served / refused, packets lost, and the node's peak RSS (sampled with psutil).
+  requests served / refused, those served without LiDAR (``fallbacks``), the hint images received (``scans``),
+  packets lost, and the node's peak RSS (sampled with psutil).
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ from levstereo_core.events import Events
 from levstereo_ros import qos
 from levstereo_ros.conversions import array_to_image, make_camera_info, make_event_packet, ns_to_stamp, stamp_to_ns
 from benchmarks.launch import NodeProcess, Peer, reserve_domain
+from benchmarks.nodes import summary_count
 from benchmarks.random_dots import B, F, H, W, hint_image, random_dot_events
 
 
@@ -189,7 +191,6 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict |
         diag_line = node.log
         node.assert_clean_exit()
         summary = next((l for l in node.log.splitlines() if "[fusion_node] served" in l), "")
-        lost = int(summary.split("packets lost ")[1].split(",")[0]) if "packets lost" in summary else -1
         t_lags = [(t - start, lag) for t, lag in lags]
         third = duration_s / 3
         first = [lag for t, lag in t_lags if t < third]
@@ -200,7 +201,10 @@ def bench_realtime(quick: bool, log_dir: Path, domain: int, extra_params: dict |
                 "lag_first_third_ms": float(np.median(first)) if first else float("nan"),
                 "lag_last_third_ms": float(np.median(last)) if last else float("nan"),
                 "lag_p99_ms": float(np.percentile([l for _, l in t_lags], 99)) if t_lags else float("nan"),
-                "packets_lost": lost, "peak_rss_mb": peak_rss / 2**20, "node_cpu_cores": cpu_fraction,
+                "packets_lost": summary_count(summary, "packets lost"), "peak_rss_mb": peak_rss / 2**20,
+                "node_cpu_cores": cpu_fraction,
+                # served without LiDAR (no fusion applied: no scan, or a stale one), and hint images received
+                "fallbacks": summary_count(summary, "fallbacks"), "scans": summary_count(summary, "scans"),
                 "node_summary": summary}
     finally:
         if node.running():

@@ -114,6 +114,21 @@ def test_the_inference_time_is_broken_into_its_stages():
     assert "; inference stages p50 (ms): window " in server.close()
 
 
+def test_the_node_benchmarks_read_the_counts_of_the_shutdown_summary():
+    """benchmarks.nodes.summary_count reads what the node benchmarks report (served, fallbacks, hint images) from
+    the summary the server writes at shutdown."""
+    from benchmarks.nodes import summary_count
+
+    server = _server()
+    _calibrate(server)
+    Feed().play(server, T0, 8)
+    assert isinstance(server.serve(T0 + 6 * PACKET_NS), Served)
+    summary = server.close()
+    assert (summary_count(summary, "served"), summary_count(summary, "fallbacks")) == (1, 0)
+    assert summary_count(summary, "scans") == 0 and summary_count(summary, "packets lost") == 0
+    assert summary_count(summary, "no such count") == -1
+
+
 def test_a_full_queue_blames_inference_only_when_the_data_were_there():
     """Without data the requests that are pushed out of the queue were waiting for the data: that is the reason,
     not "inference cannot keep up" (the worker is not running here, so requests pile up)."""
