@@ -59,11 +59,12 @@ class Scratch(NamedTuple):
 def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, scratch, keep):
     """keep[i] = hint i survives the heuristic.
 
-    ``scratch`` (:class:`Scratch`): ``omega`` (H, W) float32 and ``blocks`` (H, ceil(W / 16)) int32 must be all zero
-    on entry and are all zero again on return (only the warped hint pixels and their blocks are written, and cleared at the
-    end); ``owner`` (H, W) int32 needs no initialisation. ``blocks`` counts the warped hints per 16 pixels of a
-    row, so the window scan of step 2 skips the rows of a window that hold none (most of them: hints are sparse)
-    without reading their pixels; a skipped pixel is zero and could not be rejected, so the mask is the same.
+    ``scratch`` (:class:`Scratch`): ``omega`` (H, W) float32 and ``blocks`` (H, ceil(W / 16)) int32 must be all
+    zero on entry and are all zero again on return (only the warped hint pixels and their blocks are written, and
+    cleared at the end); ``owner`` (H, W) int32 needs no initialisation. ``blocks`` counts the warped hints per 16
+    pixels of a row, so the window scan of step 2 skips the rows of a window that hold none (most of them: hints
+    are sparse) without reading their pixels; a skipped pixel is zero and could not be rejected, so the mask is
+    the same.
     """
     omega, owner, blocks = scratch.omega, scratch.owner, scratch.blocks
     n = xs.shape[0]
