@@ -44,7 +44,7 @@ class OcclusionConfig:
     threshold: float = param(1.0, "th: rejection threshold on the disparity excess (official call passes 1)")
 
 
-_BLOCK_SHIFT = 4  # the occupancy grid counts warped hints per 16 pixels of a row
+_BLOCK_SHIFT = 4  # the occupancy grid has one flag per 16 pixels of a row
 
 
 class Scratch(NamedTuple):
@@ -52,19 +52,19 @@ class Scratch(NamedTuple):
 
     omega: np.ndarray  # (H, W) float32: the warped hints' disparities (the right-view z-buffer)
     owner: np.ndarray  # (H, W) int32: which hint holds each warped pixel
-    blocks: np.ndarray  # (H, ceil(W / 16)) int32: warped hints per 16 pixels of a row
+    blocks: np.ndarray  # (H, ceil(W / 16)) uint8: 1 where 16 pixels of a row hold a warped hint
 
 
 @kernel
 def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, scratch, keep):
     """keep[i] = hint i survives the heuristic.
 
-    ``scratch`` (:class:`Scratch`): ``omega`` (H, W) float32 and ``blocks`` (H, ceil(W / 16)) int32 must be all
+    ``scratch`` (:class:`Scratch`): ``omega`` (H, W) float32 and ``blocks`` (H, ceil(W / 16)) uint8 must be all
     zero on entry and are all zero again on return (only the warped hint pixels and their blocks are written, and
-    cleared at the end); ``owner`` (H, W) int32 needs no initialisation. ``blocks`` counts the warped hints per 16
-    pixels of a row, so the window scan of step 2 skips the rows of a window that hold none (most of them: hints
-    are sparse) without reading their pixels; a skipped pixel is zero and could not be rejected, so the mask is
-    the same.
+    cleared at the end); ``owner`` (H, W) int32 needs no initialisation. ``blocks`` flags the 16-pixel pieces of a
+    row that hold a warped hint, so the window scan of step 2 skips the rows of a window that hold none (most of
+    them: hints are sparse) without reading their pixels; a skipped pixel is zero and could not be rejected, so the
+    mask is the same.
     """
     omega, owner, blocks = scratch.omega, scratch.owner, scratch.blocks
     n = xs.shape[0]
@@ -77,8 +77,7 @@ def _visible(xs, ys, ds, height, width, rx, ry, slope, gx, threshold, scratch, k
         if x_r >= 0 and x_r <= width - 1:
             y = ys[i]
             if omega[y, x_r] < ds[i]:
-                if omega[y, x_r] == 0:
-                    blocks[y, x_r >> _BLOCK_SHIFT] += 1
+                blocks[y, x_r >> _BLOCK_SHIFT] = 1
                 omega[y, x_r] = ds[i]
                 owner[y, x_r] = i
     # winners: the hint whose value is stored at its right pixel
@@ -139,7 +138,7 @@ def _scratch_grids(height: int, width: int):
     """Per-thread scratch grids (omega, owner, blocks), reused across calls (the kernel leaves them zeroed)."""
     grids = getattr(_scratch, "grids", None)
     if grids is None or grids.omega.shape != (height, width):
-        blocks = np.zeros((height, -(-width >> _BLOCK_SHIFT)), np.int32)
+        blocks = np.zeros((height, -(-width >> _BLOCK_SHIFT)), np.uint8)
         grids = Scratch(np.zeros((height, width), np.float32), np.empty((height, width), np.int32), blocks)
         _scratch.grids = grids
     return grids
