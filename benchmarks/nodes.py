@@ -14,9 +14,17 @@ import sys
 
 from pathlib import Path
 
+import yaml
+
 from benchmarks.timing import BenchResult
 
 SHM_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_shm.xml"
+
+
+def parse_params(pairs: list[str]) -> dict:
+    """``-p NAME=VALUE`` options of the node benchmarks → {NAME: VALUE}, each value read as YAML (as ``ros2 param``
+    reads it)."""
+    return {name: yaml.safe_load(value) for name, value in (pair.split("=", 1) for pair in pairs)}
 
 
 def summary_count(summary: str, name: str) -> int:

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import psutil
-import yaml
 from event_camera_msgs.msg import EventPacket
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -37,7 +36,7 @@ from levstereo_core.events import Events
 from levstereo_ros import qos
 from levstereo_ros.conversions import array_to_image, make_camera_info, make_event_packet, ns_to_stamp, stamp_to_ns
 from benchmarks.launch import NodeProcess, Peer, reserve_domain
-from benchmarks.nodes import summary_count
+from benchmarks.nodes import parse_params, summary_count
 from benchmarks.random_dots import B, F, H, W, hint_image, random_dot_events
 
 
@@ -219,8 +218,7 @@ def prepare_run(args, name: str) -> tuple[Path, int, dict]:
     log_dir = Path(args.log_dir or Path(os.environ.get("TMPDIR", "/tmp")) / f"{name}_{os.getpid()}")
     log_dir.mkdir(parents=True, exist_ok=True)
     domain = int(os.environ.get("ROS_DOMAIN_ID", 0)) or reserve_domain(name)
-    extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in args.param)}
-    return log_dir, domain, extra
+    return log_dir, domain, parse_params(args.param)
 
 
 def main(argv=None) -> int:

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 import torch
-import yaml
 
+from benchmarks.nodes import parse_params
 from benchmarks.random_dots import H, W, hint_image, random_dot_events
 from levstereo_core.backbones import backbone_config_type
 from levstereo_core.config import from_mapping
@@ -45,10 +45,10 @@ def main() -> None:
     fusion = FusionConfig(method=args.method, representation=args.representation, num_events=args.events)
     prefix = f"{args.backbone}."
     settings = {}
-    for name, value in (p.split("=", 1) for p in args.param):
+    for name, value in parse_params(args.param).items():
         if not name.startswith(prefix):
             raise SystemExit(f"-p {name}: only {prefix}* parameters are taken here")
-        settings[name[len(prefix):]] = yaml.safe_load(value)
+        settings[name[len(prefix):]] = value
     # the node's path: the plan derives the backbone's representation and fusion from the fusion config
     plan = resolve_plan(fusion, backbone=args.backbone,
                         backbone_config=from_mapping(backbone_config_type(args.backbone), settings))
