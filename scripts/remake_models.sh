@@ -21,12 +21,14 @@
 #      its own: the histogram BTH and VSH models from the full-width models narrowed (16 epochs), then the
 #      voxel-grid ones, then the two baselines; then the BTH and VSH models of each again from their own
 #      half-width weights (16 epochs), shipping final weights.
+#  10. into an OUT of its own: the full-width mdes BTH and VSH models again, each from its own weights (40 epochs),
+#      shipping final weights (the half-width models of step 8 were narrowed from the earlier ones).
 # Steps 2-4 replace a shipped model only when its validation 1PE is lower (scripts/ship_models.py --merge), steps
-# 5-8 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
+# 5-10 always (--final: the validation set is too small to pick an epoch, docs/training.md). Every step resumes
 # when rerun. Measured here, step by step (docs/training.md): simulation about 25 min, train_models.sh 26 min, the
 # first four finetune steps 35, 40, 24 and 18 min, the next three 38, 44 and 24 min, then 65, 19, 30 and 25 min of
-# wall time, step 8 85 min (two of its epochs slowed by swapping; without, about 50 min) and step 9 88 min; about
-# 9.5 h in all on 2 cores.
+# wall time, step 8 85 min (two of its epochs slowed by swapping; without, about 50 min), step 9 88 min and step
+# 10 64 min; about 10.5 h in all on 2 cores.
 #
 #   bash scripts/remake_models.sh
 set -euo pipefail
@@ -60,3 +62,5 @@ half2=(env OUT=out/finetune_half_round2 DATA=out/finetune_models/data SHIP=final
     bash scripts/finetune_models.sh
 "${half[@]}" OUT=out/finetune_half_round2_histogram MODELS="histogram_bth histogram_vsh" bash scripts/finetune_models.sh
 "${half[@]}" OUT=out/finetune_half_round2_voxelgrid MODELS="voxelgrid_bth voxelgrid_vsh" bash scripts/finetune_models.sh
+round7=(env OUT=out/finetune8 DATA=out/finetune_models/data SHIP=final)
+"${round7[@]}" MODELS="mdes_bth mdes_vsh" EPOCHS=40 bash scripts/finetune_models.sh
